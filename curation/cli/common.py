@@ -1,0 +1,20 @@
+"""Options shared by the commands that take a pool, and the one way they open it."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+from curation.pool import Pool, load_pool
+
+DataRoot = Annotated[str | None, typer.Option("--dataroot", help="nuScenes-format dataset root; default: the embedded pool.")]
+Version = Annotated[str | None, typer.Option("--version", help="Table folder, e.g. v1.0-mini or v1.0-trainval.")]
+Splits = Annotated[str | None, typer.Option("--splits", help="JSON {split: [scene names]} overriding the dataset's own splits.")]
+Split = Annotated[str | None, typer.Option("--split", help="Use only the clips of this split (train, val, ...).")]
+TauC = Annotated[float, typer.Option("--tau-c", help="Turn-count threshold τc for the L/R/O/S category.")]
+
+
+def open_pool(dataroot: str | None, version: str | None, splits: str | None = None,
+              split: str | None = None, tau_c: float = 4.0) -> Pool:
+    return load_pool(dataroot, version, splits=splits, split=split, tau_c=tau_c)

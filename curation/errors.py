@@ -1,0 +1,42 @@
+"""Domain errors. Every error a user can cause names the file, the record and the field."""
+
+from __future__ import annotations
+
+
+class ActiveADError(Exception):
+    """Base of all errors that the CLI reports as one line, without a traceback."""
+
+
+class PoolError(ActiveADError):
+    """A pool source is missing, malformed or inconsistent.
+
+    ``path`` is the file, ``token`` the record, ``field`` the field (each may be None).
+    """
+
+    def __init__(self, message: str, *, path: str | None = None, token: str | None = None,
+                 field: str | None = None):
+        self.path, self.token, self.field = path, token, field
+        where = []
+        if path is not None:
+            where.append(str(path))
+        if token is not None:
+            where.append(f"record {token}")
+        if field is not None:
+            where.append(f"field '{field}'")
+        super().__init__(f"{': '.join(where)}: {message}" if where else message)
+
+
+class SelectionError(ActiveADError):
+    """A selection request that cannot be satisfied (budget, parameters, exhausted pool)."""
+
+
+class ManifestError(ActiveADError):
+    """A manifest file that is malformed or does not belong to the pool."""
+
+
+class OutputsError(ActiveADError):
+    """A PlannerOutputs file or object that violates the contract; names the key and index."""
+
+
+class LabelAccessError(ActiveADError):
+    """Labels of a clip were asked for before the Oracle revealed them."""

@@ -1,0 +1,209 @@
+"""PlannerOutputs (DESIGN.md §2) and its file format ``activead.outputs/v1``.
+
+One ``.npz`` readable with ``allow_pickle=False``. Per key frame F and agent A (agents ragged as CSR
+offsets): positions are metres in the current ego frame of that key frame (x forward, y left),
+trajectories are cumulative positions at +0.5 .. +3 s.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from curation.errors import OutputsError
+
+SCHEMA = "activead.outputs/v1"
+AGENT_CLASSES = ("vehicle", "pedestrian", "cyclist")
+PROB_TOL = 1e-3
+
+
+@dataclass(frozen=True)
+class PlannerOutputs:
+    """sample_token (F,) str; ego_plan (F, 3, 6, 2) float32 in command order [right, left, straight];
+    agent_offsets (F+1,) int64; agent_xy (A, 2); agent_score (A,) in [0, 1]; agent_class (A,) int8
+    (0 vehicle, 1 pedestrian, 2 cyclist); agent_traj (A, K, 6, 2); agent_mode_prob (A, K) rows
+    summing to 1; embedding (F, D) optional."""
+
+    sample_token: np.ndarray
+    ego_plan: np.ndarray
+    agent_offsets: np.ndarray
+    agent_xy: np.ndarray
+    agent_score: np.ndarray
+    agent_class: np.ndarray
+    agent_traj: np.ndarray
+    agent_mode_prob: np.ndarray
+    embedding: np.ndarray | None = None
+
+    def __post_init__(self):
+        conv = {
+            "sample_token": lambda a: np.asarray(a).astype(str),
+            "ego_plan": lambda a: np.asarray(a, dtype=np.float32),
+            "agent_offsets": lambda a: np.asarray(a, dtype=np.int64),
+            "agent_xy": lambda a: np.asarray(a, dtype=np.float32),
+            "agent_score": lambda a: np.asarray(a, dtype=np.float32),
+            "agent_class": lambda a: np.asarray(a, dtype=np.int8),
+            "agent_traj": lambda a: np.asarray(a, dtype=np.float32),
+            "agent_mode_prob": lambda a: np.asarray(a, dtype=np.float32),
+        }
+        for k, f in conv.items():
+            object.__setattr__(self, k, f(getattr(self, k)))
+        if self.embedding is not None:
+            object.__setattr__(self, "embedding", np.asarray(self.embedding, dtype=np.float32))
+        validate(self)
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.sample_token.shape[0])
+
+    @property
+    def n_modes(self) -> int:
+        return int(self.agent_traj.shape[1])
+
+    def frame_of_agent(self) -> np.ndarray:
+        """(A,) int64: the frame row of each agent."""
+        counts = np.diff(self.agent_offsets)
+        return np.repeat(np.arange(self.n_frames, dtype=np.int64), counts)
+
+    def take(self, rows: np.ndarray) -> PlannerOutputs:
+        """The outputs of these frame rows, in this order."""
+        rows = np.asarray(rows, dtype=np.int64)
+        starts, ends = self.agent_offsets[rows], self.agent_offsets[rows + 1]
+        counts = ends - starts
+        offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        agent_rows = (np.repeat(starts - offsets[:-1], counts) + np.arange(offsets[-1])) if len(rows) else \
+            np.zeros(0, dtype=np.int64)
+        return PlannerOutputs(
+            sample_token=self.sample_token[rows], ego_plan=self.ego_plan[rows], agent_offsets=offsets,
+            agent_xy=self.agent_xy[agent_rows], agent_score=self.agent_score[agent_rows],
+            agent_class=self.agent_class[agent_rows], agent_traj=self.agent_traj[agent_rows],
+            agent_mode_prob=self.agent_mode_prob[agent_rows],
+            embedding=None if self.embedding is None else self.embedding[rows])
+
+    @staticmethod
+    def concat(parts: list[PlannerOutputs]) -> PlannerOutputs:
+        if not parts:
+            raise OutputsError("nothing to concatenate")
+        offs = [parts[0].agent_offsets]
+        base = parts[0].agent_offsets[-1]
+        for p in parts[1:]:
+            offs.append(p.agent_offsets[1:] + base)
+            base += p.agent_offsets[-1]
+        emb = None
+        if all(p.embedding is not None for p in parts):
+            emb = np.concatenate([p.embedding for p in parts])
+        return PlannerOutputs(
+            sample_token=np.concatenate([p.sample_token for p in parts]),
+            ego_plan=np.concatenate([p.ego_plan for p in parts]), agent_offsets=np.concatenate(offs),
+            agent_xy=np.concatenate([p.agent_xy for p in parts]),
+            agent_score=np.concatenate([p.agent_score for p in parts]),
+            agent_class=np.concatenate([p.agent_class for p in parts]),
+            agent_traj=np.concatenate([p.agent_traj for p in parts]),
+            agent_mode_prob=np.concatenate([p.agent_mode_prob for p in parts]), embedding=emb)
+
+
+def _first_bad(mask: np.ndarray) -> int:
+    flat = np.flatnonzero(np.asarray(mask).reshape(mask.shape[0], -1).any(axis=1)) if mask.ndim > 1 \
+        else np.flatnonzero(mask)
+    return int(flat[0])
+
+
+def validate(o: PlannerOutputs, where: str = "PlannerOutputs") -> None:
+    """Shapes, dtypes, CSR offsets, probabilities and finiteness; raises naming key and first bad index."""
+    def err(key, msg):
+        raise OutputsError(f"{where}: key '{key}': {msg}")
+
+    F = o.sample_token.shape[0] if o.sample_token.ndim == 1 else err("sample_token", f"must be 1-D, got shape {o.sample_token.shape}")
+    if o.ego_plan.shape != (F, 3, 6, 2):
+        err("ego_plan", f"shape {o.ego_plan.shape}, expected ({F}, 3, 6, 2)")
+    if o.agent_offsets.shape != (F + 1,):
+        err("agent_offsets", f"shape {o.agent_offsets.shape}, expected ({F + 1},)")
+    if F + 1 and o.agent_offsets[0] != 0:
+        err("agent_offsets", f"must start at 0, index 0 is {o.agent_offsets[0]}")
+    d = np.diff(o.agent_offsets)
+    if (d < 0).any():
+        i = int(np.flatnonzero(d < 0)[0]) + 1
+        err("agent_offsets", f"not monotonic at index {i} ({o.agent_offsets[i - 1]} > {o.agent_offsets[i]})")
+    A = int(o.agent_offsets[-1])
+    if o.agent_xy.shape != (A, 2):
+        err("agent_xy", f"shape {o.agent_xy.shape}, expected ({A}, 2) from agent_offsets[-1]")
+    for key in ("agent_score", "agent_class"):
+        if getattr(o, key).shape != (A,):
+            err(key, f"shape {getattr(o, key).shape}, expected ({A},)")
+    if o.agent_traj.ndim != 4 or o.agent_traj.shape[0] != A or o.agent_traj.shape[2:] != (6, 2):
+        err("agent_traj", f"shape {o.agent_traj.shape}, expected ({A}, K, 6, 2)")
+    K = o.agent_traj.shape[1]
+    if K < 1:
+        err("agent_traj", "needs at least one mode")
+    if o.agent_mode_prob.shape != (A, K):
+        err("agent_mode_prob", f"shape {o.agent_mode_prob.shape}, expected ({A}, {K})")
+    if o.embedding is not None and (o.embedding.ndim != 2 or o.embedding.shape[0] != F):
+        err("embedding", f"shape {o.embedding.shape}, expected ({F}, D)")
+    for key in ("ego_plan", "agent_xy", "agent_score", "agent_traj", "agent_mode_prob", "embedding"):
+        a = getattr(o, key)
+        if a is not None and a.size and not np.isfinite(a).all():
+            err(key, f"non-finite value at index {_first_bad(~np.isfinite(a))}")
+    if A:
+        bad = (o.agent_score < 0) | (o.agent_score > 1)
+        if bad.any():
+            err("agent_score", f"outside [0, 1] at index {_first_bad(bad)}")
+        bad = (o.agent_class < 0) | (o.agent_class >= len(AGENT_CLASSES))
+        if bad.any():
+            err("agent_class", f"value {o.agent_class[_first_bad(bad)]} at index {_first_bad(bad)} "
+                               f"(0 vehicle, 1 pedestrian, 2 cyclist)")
+        bad = (o.agent_mode_prob < -PROB_TOL).any(axis=1) | (np.abs(o.agent_mode_prob.sum(axis=1) - 1) > PROB_TOL)
+        if bad.any():
+            i = _first_bad(bad)
+            err("agent_mode_prob", f"row {i} sums to {o.agent_mode_prob[i].sum():.6f}, expected 1 ± {PROB_TOL}")
+
+
+def save_outputs(path: str, o: PlannerOutputs) -> None:
+    """Write ``activead.outputs/v1`` atomically (temporary file, then rename)."""
+    arrays = {f.name: getattr(o, f.name) for f in fields(o) if getattr(o, f.name) is not None}
+    arrays["sample_token"] = o.sample_token.astype(str)
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    tmp = os.path.join(d, f".{os.path.basename(path)}.tmp-{os.getpid()}.npz")
+    try:
+        np.savez(tmp, schema=np.array(SCHEMA), **arrays)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def load_outputs(path: str) -> PlannerOutputs:
+    """Read and validate an ``activead.outputs/v1`` file."""
+    if not os.path.exists(path):
+        raise OutputsError(f"{path}: file not found")
+    try:
+        z = np.load(path, allow_pickle=False)
+    except Exception as e:
+        raise OutputsError(f"{path}: not a readable .npz ({e})") from None
+    with z:
+        keys = set(z.files)
+        if "schema" not in keys:
+            raise OutputsError(f"{path}: key 'schema' is missing (expected '{SCHEMA}')")
+        schema = str(z["schema"])
+        if schema != SCHEMA:
+            raise OutputsError(f"{path}: key 'schema' is '{schema}', expected '{SCHEMA}'")
+        required = [f.name for f in fields(PlannerOutputs) if f.name != "embedding"]
+        for k in required:
+            if k not in keys:
+                raise OutputsError(f"{path}: key '{k}' is missing")
+        kw = {k: z[k] for k in required}
+        if "embedding" in keys:
+            kw["embedding"] = z["embedding"]
+    dtypes = {"agent_offsets": np.integer, "agent_class": np.integer, "ego_plan": np.floating,
+              "agent_xy": np.floating, "agent_score": np.floating, "agent_traj": np.floating,
+              "agent_mode_prob": np.floating}
+    for k, kind in dtypes.items():
+        if not np.issubdtype(kw[k].dtype, kind):
+            raise OutputsError(f"{path}: key '{k}' has dtype {kw[k].dtype}, expected {kind.__name__}")
+    if kw["sample_token"].dtype.kind not in "US":
+        raise OutputsError(f"{path}: key 'sample_token' has dtype {kw['sample_token'].dtype}, expected str")
+    try:
+        return PlannerOutputs(**kw)
+    except OutputsError as e:
+        raise OutputsError(f"{path}: {str(e).removeprefix('PlannerOutputs: ')}") from None

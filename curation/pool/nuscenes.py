@@ -1,0 +1,252 @@
+"""Reader for datasets in the nuScenes schema (v1.0-mini, v1.0-trainval, the simulated pool).
+
+Reads only scene, sample, sample_data, ego_pose, calibrated_sensor, sensor and log (never the
+annotations: those are the Oracle's), plus the CAN bus ``pose`` messages where present.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from curation.errors import PoolError
+from curation.pool import rules, splits
+from curation.pool.contract import Pool, PoolSource
+from curation.pool.jsontable import read_columns, read_small
+
+LIDAR_CHANNEL = "LIDAR_TOP"
+
+_SAMPLE_DATA = pa.schema([("token", pa.string()), ("sample_token", pa.string()),
+                          ("ego_pose_token", pa.string()), ("calibrated_sensor_token", pa.string()),
+                          ("filename", pa.string()), ("timestamp", pa.int64()),
+                          ("is_key_frame", pa.bool_())])
+_EGO_POSE = pa.schema([("token", pa.string()), ("translation", pa.list_(pa.float64())),
+                       ("rotation", pa.list_(pa.float64())), ("timestamp", pa.int64())])
+
+
+def _dangling(path: str, tokens: np.ndarray, field: str, values: np.ndarray, known) -> None:
+    """Raise naming the first record whose ``field`` points to no known token."""
+    ok = pd.Index(known).get_indexer(pd.Index(values)) >= 0 if len(values) else np.zeros(0, bool)
+    if not ok.all():
+        i = int(np.flatnonzero(~ok)[0])
+        raise PoolError(f"points to '{values[i]}', which does not exist", path=path,
+                        token=str(tokens[i]), field=field)
+
+
+def _fixed_list(table: pa.Table, name: str, width: int, path: str) -> np.ndarray:
+    col = table.column(name).combine_chunks()
+    lengths = pc.list_value_length(col).to_numpy(zero_copy_only=False)
+    bad = np.flatnonzero(lengths != width)
+    if bad.size:
+        i = int(bad[0])
+        raise PoolError(f"has {lengths[i]} values, expected {width}", path=path,
+                        token=table.column("token")[i].as_py(), field=name)
+    return pc.list_flatten(col).to_numpy(zero_copy_only=False).reshape(-1, width).astype(np.float64)
+
+
+def load_nuscenes(dataroot: str, version: str, splits_file: str | None = None,
+                  tau_c: float = 4.0) -> Pool:
+    """Load a nuScenes-format dataset at ``<dataroot>/<version>/`` as a :class:`Pool`."""
+    if tau_c < 0:
+        raise PoolError(f"tau_c must be >= 0, got {tau_c}", field="tau_c")
+    dataroot = os.path.abspath(os.path.expanduser(str(dataroot)))
+    root = os.path.join(dataroot, version)
+    if not os.path.isdir(root):
+        raise PoolError("dataset version folder not found (check --dataroot and --version)", path=root)
+
+    def path(t: str) -> str:
+        return os.path.join(root, f"{t}.json")
+
+    scenes = pd.DataFrame(read_small(path("scene"), ("token", "name", "description", "log_token",
+                                                      "first_sample_token", "last_sample_token")))
+    logs = pd.DataFrame(read_small(path("log"), ("token", "location")))
+    sensors = pd.DataFrame(read_small(path("sensor"), ("token", "channel")))
+    cal = read_small(path("calibrated_sensor"), ("token", "sensor_token", "translation", "rotation"))
+    samples = pd.DataFrame(read_small(path("sample"), ("token", "timestamp", "scene_token", "prev", "next")))
+    if scenes.empty:
+        raise PoolError("no scenes", path=path("scene"))
+
+    _dangling(path("scene"), scenes["token"].to_numpy(), "log_token", scenes["log_token"].to_numpy(),
+              logs["token"])
+    cal_df = pd.DataFrame({"token": [c["token"] for c in cal], "sensor_token": [c["sensor_token"] for c in cal]})
+    _dangling(path("calibrated_sensor"), cal_df["token"].to_numpy(), "sensor_token",
+              cal_df["sensor_token"].to_numpy(), sensors["token"])
+    lidar_sensors = sensors.loc[sensors["channel"] == LIDAR_CHANNEL, "token"]
+    if lidar_sensors.empty:
+        raise PoolError(f"no sensor with channel {LIDAR_CHANNEL}", path=path("sensor"), field="channel")
+    lidar_cal = cal_df.loc[cal_df["sensor_token"].isin(lidar_sensors), "token"].to_numpy()
+    cal_by_token = {c["token"]: c for c in cal if c["token"] in set(lidar_cal)}
+    for tok, c in cal_by_token.items():
+        if len(c["translation"]) != 3 or len(c["rotation"]) != 4:
+            raise PoolError("translation must have 3 values and rotation 4", path=path("calibrated_sensor"),
+                            token=tok, field="translation" if len(c["translation"]) != 3 else "rotation")
+
+    # --- samples: scene membership and chain order -------------------------------------------
+    _dangling(path("sample"), samples["token"].to_numpy(), "scene_token", samples["scene_token"].to_numpy(),
+              scenes["token"])
+    _dangling(path("scene"), scenes["token"].to_numpy(), "first_sample_token",
+              scenes["first_sample_token"].to_numpy(), samples["token"])
+    scenes = scenes.sort_values(["name", "token"], kind="stable").reset_index(drop=True)
+    scene_order = pd.Series(np.arange(len(scenes)), index=scenes["token"])
+    samples["scene_idx"] = scene_order.reindex(samples["scene_token"]).to_numpy()
+    samples = samples.sort_values(["scene_idx", "timestamp", "token"], kind="stable").reset_index(drop=True)
+    _check_chain(samples, scenes, path("sample"))
+
+    # --- LIDAR_TOP key frames ----------------------------------------------------------------
+    lidar_cal_arr = pa.array(list(lidar_cal), type=pa.string())
+    sd = read_columns(path("sample_data"), _SAMPLE_DATA,
+                      keep=lambda t: pc.and_(t.column("is_key_frame"),
+                                             pc.is_in(t.column("calibrated_sensor_token"),
+                                                      value_set=lidar_cal_arr)))
+    sd_tok = sd.column("token").to_numpy(zero_copy_only=False)
+    sd_sample = sd.column("sample_token").to_numpy(zero_copy_only=False)
+    _dangling(path("sample_data"), sd_tok, "sample_token", sd_sample, samples["token"])
+    counts = pd.Series(sd_sample).value_counts()
+    dup = counts[counts > 1]
+    if len(dup):
+        raise PoolError(f"{dup.iloc[0]} LIDAR_TOP key-frame sample_data records point to this sample",
+                        path=path("sample_data"), token=str(dup.index[0]), field="sample_token")
+    pos = pd.Index(sd_sample).get_indexer(pd.Index(samples["token"]))
+    if (pos < 0).any():
+        i = int(np.flatnonzero(pos < 0)[0])
+        raise PoolError("no LIDAR_TOP key-frame sample_data points to this sample",
+                        path=path("sample_data"), token=str(samples["token"].iloc[i]), field="sample_token")
+    ego_tok = sd.column("ego_pose_token").to_numpy(zero_copy_only=False)[pos]
+    cal_tok = sd.column("calibrated_sensor_token").to_numpy(zero_copy_only=False)[pos]
+    filenames = sd.column("filename").to_numpy(zero_copy_only=False)[pos]
+
+    need = pa.array(list(ego_tok), type=pa.string())
+    ep = read_columns(path("ego_pose"), _EGO_POSE, keep=lambda t: pc.is_in(t.column("token"), value_set=need))
+    ep_tok = ep.column("token").to_numpy(zero_copy_only=False)
+    _dangling(path("sample_data"), sd_tok[pos], "ego_pose_token", ego_tok, ep_tok)
+    ep_pos = pd.Index(ep_tok).get_indexer(pd.Index(ego_tok))
+    trans = _fixed_list(ep, "translation", 3, path("ego_pose"))[ep_pos]
+    rot = _fixed_list(ep, "rotation", 4, path("ego_pose"))[ep_pos]
+
+    # --- per-frame kinematics ----------------------------------------------------------------
+    scene_idx = samples["scene_idx"].to_numpy()
+    n_frames = np.bincount(scene_idx, minlength=len(scenes))
+    starts = np.concatenate([[0], np.cumsum(n_frames)[:-1]])
+    clip_start = starts[scene_idx]
+    clip_len = n_frames[scene_idx]
+    frame_idx = np.arange(len(samples)) - clip_start
+    xy = trans[:, :2]
+    yaw = rules.yaw_from_quaternion(rot)
+    ts_us = samples["timestamp"].to_numpy(np.int64)
+    t_s = (ts_us - ts_us.min()) / 1e6
+    fut_idx, fut_mask = rules.future_indices(clip_start, clip_len)
+    ego_fut = rules.to_ego_frame(xy[fut_idx], xy, yaw)
+    cmd = rules.command_from_future(ego_fut)
+
+    speed = rules.finite_difference_speed(xy, t_s, clip_start, clip_len)
+    accel = rules.finite_difference_rate(speed, t_s, clip_start, clip_len)
+    yaw_rate = rules.finite_difference_rate(yaw, t_s, clip_start, clip_len, angular=True)
+    has_can = np.zeros(len(scenes), dtype=bool)
+    can_dir = os.path.join(dataroot, "can_bus")
+    for si, name in enumerate(scenes["name"]):
+        f = os.path.join(can_dir, f"{name}_pose.json")
+        if n_frames[si] and os.path.exists(f):
+            rows = slice(starts[si], starts[si] + n_frames[si])
+            speed[rows], accel[rows], yaw_rate[rows] = _can_pose_at(f, ts_us[rows])
+            has_can[si] = True
+
+    cal_t = np.array([cal_by_token[c]["translation"] for c in cal_tok], dtype=np.float64).reshape(-1, 3)
+    cal_q = np.array([cal_by_token[c]["rotation"] for c in cal_tok], dtype=np.float64).reshape(-1, 4)
+
+    clip_ids = scenes["token"].to_numpy(dtype=object)
+    frames = pd.DataFrame({
+        "clip_id": clip_ids[scene_idx], "frame_idx": frame_idx.astype(np.int32),
+        "sample_token": samples["token"].to_numpy(dtype=object), "timestamp_us": ts_us,
+        "x": xy[:, 0], "y": xy[:, 1], "z": trans[:, 2], "yaw": yaw, "speed": speed, "accel": accel,
+        "yaw_rate": yaw_rate, "command": np.asarray(rules.COMMANDS, dtype=object)[cmd],
+        "lidar_path": filenames.astype(object),
+    })
+
+    # --- per-clip metadata -------------------------------------------------------------------
+    counts = np.zeros((len(scenes), 3), dtype=np.int64)
+    np.add.at(counts, (scene_idx, cmd), 1)
+    with np.errstate(invalid="ignore"):
+        avg_speed = np.bincount(scene_idx, weights=speed, minlength=len(scenes)) / np.maximum(n_frames, 1)
+    weather, lighting = rules.weather_lighting(scenes["description"].astype(str))
+    split, _origin = splits.resolve(scenes["name"].to_numpy(), dataroot, version, splits_file)
+    location = logs.set_index("token")["location"].reindex(scenes["log_token"]).to_numpy(dtype=object)
+    n_left, n_right = counts[:, rules.COMMAND_INDEX["left"]], counts[:, rules.COMMAND_INDEX["right"]]
+    clips = pd.DataFrame({
+        "scene_name": scenes["name"].to_numpy(dtype=object), "split": split, "weather": weather,
+        "lighting": lighting, "subset": rules.subset_of(weather, lighting), "n_frames": n_frames,
+        "avg_speed": avg_speed, "n_left": n_left, "n_right": n_right,
+        "n_straight": counts[:, rules.COMMAND_INDEX["straight"]],
+        "category": rules.category(n_left, n_right, tau_c), "location": location,
+        "description": scenes["description"].to_numpy(dtype=object), "has_can": has_can,
+    }, index=pd.Index(clip_ids, name="clip_id"))
+    source = PoolSource(kind="nuscenes", dataroot=dataroot, version=version,
+                        splits=os.path.abspath(splits_file) if splits_file else None)
+    return Pool(clips=clips, frames=frames, ego_fut=ego_fut, ego_fut_mask=fut_mask, ego_rotation=rot,
+                lidar2ego_translation=cal_t, lidar2ego_rotation=cal_q, source=source, tau_c=float(tau_c))
+
+
+def _check_chain(samples: pd.DataFrame, scenes: pd.DataFrame, path: str) -> None:
+    """Each scene's samples, in time order, must link first -> next -> ... -> last."""
+    tok = samples["token"].to_numpy(dtype=object)
+    grp = samples["scene_idx"].to_numpy()
+    first = np.r_[True, grp[1:] != grp[:-1]]
+    last = np.r_[grp[1:] != grp[:-1], True]
+    blank = np.array([""], dtype=object)
+    exp_next = np.where(last, "", np.concatenate([tok[1:], blank])).astype(object)
+    exp_prev = np.where(first, "", np.concatenate([blank, tok[:-1]])).astype(object)
+    for field, got, exp in (("next", samples["next"].to_numpy(dtype=object), exp_next),
+                            ("prev", samples["prev"].to_numpy(dtype=object), exp_prev)):
+        bad = np.flatnonzero(got != exp)
+        if bad.size:
+            i = int(bad[0])
+            scene = scenes["name"].iloc[grp[i]]
+            raise PoolError(f"the sample chain of {scene} is broken: '{field}' is '{got[i]}', "
+                            f"expected '{exp[i]}' (samples in timestamp order)", path=path,
+                            token=str(tok[i]), field=field)
+    heads = tok[first]
+    tails = tok[last]
+    present = np.unique(grp)
+    for field, want, have in (("first_sample_token", scenes["first_sample_token"].to_numpy(dtype=object)[present], heads),
+                              ("last_sample_token", scenes["last_sample_token"].to_numpy(dtype=object)[present], tails)):
+        bad = np.flatnonzero(want != have)
+        if bad.size:
+            i = int(bad[0])
+            raise PoolError(f"is '{want[i]}' but the scene's chain {'starts' if field[0] == 'f' else 'ends'} at "
+                            f"'{have[i]}'", path=os.path.join(os.path.dirname(path), "scene.json"),
+                            token=str(scenes["token"].iloc[present[i]]), field=field)
+
+
+def _can_pose_at(path: str, ts_us: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """CAN ``pose`` at the nearest utime: (speed vel[0] m/s, accel[0] m/s², rotation_rate[2] rad/s)."""
+    try:
+        with open(path, "rb") as f:
+            msgs = json.load(f)
+    except json.JSONDecodeError as e:
+        raise PoolError(f"malformed JSON at line {e.lineno} column {e.colno}: {e.msg}", path=path) from None
+    if not isinstance(msgs, list) or not msgs:
+        raise PoolError("expected a non-empty JSON array of pose messages", path=path)
+    try:
+        utime = np.array([m["utime"] for m in msgs], dtype=np.int64)
+        vel = np.array([m["vel"] for m in msgs], dtype=np.float64)
+        acc = np.array([m["accel"] for m in msgs], dtype=np.float64)
+        rr = np.array([m["rotation_rate"] for m in msgs], dtype=np.float64)
+    except (KeyError, TypeError, ValueError) as e:
+        for i, m in enumerate(msgs):
+            for k in ("utime", "vel", "accel", "rotation_rate"):
+                if not isinstance(m, dict) or k not in m:
+                    raise PoolError("message lacks a required field", path=path, token=f"message #{i}",
+                                    field=k) from None
+        raise PoolError(f"pose messages are malformed: {e}", path=path) from None
+    if vel.ndim != 2 or vel.shape[1] != 3 or acc.shape != vel.shape or rr.shape != vel.shape:
+        raise PoolError("vel, accel and rotation_rate must have 3 values each", path=path, field="vel")
+    order = np.argsort(utime, kind="stable")
+    utime, vel, acc, rr = utime[order], vel[order], acc[order], rr[order]
+    j = np.clip(np.searchsorted(utime, ts_us), 1, len(utime) - 1) if len(utime) > 1 else np.zeros(len(ts_us), int)
+    if len(utime) > 1:
+        j = np.where(np.abs(utime[j - 1] - ts_us) <= np.abs(utime[j] - ts_us), j - 1, j)
+    return vel[j, 0], acc[j, 0], rr[j, 2]

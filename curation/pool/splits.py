@@ -1,0 +1,74 @@
+"""Scene splits: a user's JSON, the dataset's own split file, or the devkit's official lists."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from curation.errors import PoolError
+
+DATASET_SPLITS_FILE = "splits.json"  # <dataroot>/<version>/splits.json, written by the simulated pool
+
+
+def read_splits_file(path: str) -> dict[str, list[str]]:
+    """``{split: [scene names]}`` from a JSON file, validated."""
+    if not os.path.exists(path):
+        raise PoolError("splits file not found", path=path)
+    try:
+        with open(path, encoding="utf-8") as f:
+            data = json.load(f)
+    except json.JSONDecodeError as e:
+        raise PoolError(f"malformed JSON at line {e.lineno} column {e.colno}: {e.msg}", path=path) from None
+    if not isinstance(data, dict):
+        raise PoolError("expected an object {split: [scene names]}", path=path)
+    for k, v in data.items():
+        if not isinstance(v, list) or not all(isinstance(n, str) for n in v):
+            raise PoolError("expected a list of scene names", path=path, field=k)
+    return data
+
+
+def official_splits(version: str) -> dict[str, list[str]] | None:
+    """The devkit's scene lists when ``nuscenes.utils.splits`` is importable, else None."""
+    try:
+        from nuscenes.utils import splits as s  # type: ignore
+    except Exception:
+        return None
+    if "mini" in version:
+        return {"train": list(s.mini_train), "val": list(s.mini_val)}
+    if "test" in version:
+        return {"test": list(s.test)}
+    return {"train": list(s.train), "val": list(s.val)}
+
+
+def resolve(scene_names: np.ndarray, dataroot: str, version: str,
+            splits_file: str | None = None) -> tuple[np.ndarray, str]:
+    """Split per scene (None where no list names it) and a label of where the lists came from.
+
+    Order: the user's file, then the dataset's own ``splits.json``, then the official lists.
+    """
+    origin = "none"
+    lists = None
+    own = os.path.join(dataroot, version, DATASET_SPLITS_FILE)
+    if splits_file is not None:
+        lists, origin = read_splits_file(splits_file), splits_file
+    elif os.path.exists(own):
+        lists, origin = read_splits_file(own), own
+    else:
+        lists = official_splits(version)
+        origin = "nuscenes.utils.splits" if lists is not None else "none"
+    out = np.full(len(scene_names), None, dtype=object)
+    if not lists:
+        return out, origin
+    seen: dict[str, str] = {}
+    for split, names in lists.items():
+        for n in names:
+            if n in seen and seen[n] != split:
+                raise PoolError(f"scene {n} is listed in both '{seen[n]}' and '{split}'",
+                                path=origin, field=split)
+            seen[n] = split
+    import pandas as pd
+    mapped = pd.Series(np.asarray(scene_names, dtype=object)).map(seen)
+    out[:] = [None if pd.isna(v) else v for v in mapped]
+    return out, origin

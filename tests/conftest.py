@@ -1,0 +1,20 @@
+import os
+
+import pytest
+
+from tests.builder import VERSION, build_dataset
+
+
+@pytest.fixture(scope="session")
+def dataset(tmp_path_factory):
+    """(dataroot, version, truth) of the known-answer nuScenes-format dataset."""
+    root = str(tmp_path_factory.mktemp("nuscenes"))
+    truth = build_dataset(root)
+    return root, VERSION, truth
+
+
+@pytest.fixture(autouse=True)
+def _isolated_home(tmp_path, monkeypatch):
+    """Never touch the user's cache: the default pool lives under a per-test ACTIVEAD_HOME."""
+    if not os.environ.get("ACTIVEAD_TEST_KEEP_HOME"):
+        monkeypatch.setenv("ACTIVEAD_HOME", str(tmp_path / "activead-home"))
