@@ -1,0 +1,158 @@
+"""Bad input: each problem raises one PoolError naming the file, the record and the field."""
+
+import json
+import os
+import shutil
+
+import pyarrow as pa
+import pytest
+
+from curation.errors import PoolError
+from curation.pool import load_pool
+from curation.pool.jsontable import read_columns
+
+
+@pytest.fixture
+def copy(dataset, tmp_path):
+    root, version, _ = dataset
+    dst = tmp_path / "ds"
+    shutil.copytree(os.path.join(root, version), dst / version)
+    shutil.copytree(os.path.join(root, "can_bus"), dst / "can_bus")
+    return str(dst), version
+
+
+def table(root, version, name):
+    return os.path.join(root, version, f"{name}.json")
+
+
+def edit(root, version, name, fn):
+    p = table(root, version, name)
+    with open(p) as f:
+        recs = json.load(f)
+    fn(recs)
+    with open(p, "w") as f:
+        json.dump(recs, f, indent=0)
+    return recs
+
+
+def test_missing_table(copy):
+    root, version = copy
+    os.remove(table(root, version, "ego_pose"))
+    with pytest.raises(PoolError, match=r"ego_pose\.json: table not found"):
+        load_pool(root, version)
+
+
+def test_missing_version_folder(copy):
+    root, _ = copy
+    with pytest.raises(PoolError, match="v1.0-trainval.*not found"):
+        load_pool(root, "v1.0-trainval")
+
+
+@pytest.mark.parametrize("name", ["scene", "sample_data"])
+def test_malformed_json_names_line(copy, name):
+    root, version = copy
+    p = table(root, version, name)
+    text = open(p).read()
+    cut = text.index('"token"', len(text) // 2)
+    open(p, "w").write(text[:cut] + '"token" "x",' + text[cut + 7:])
+    with pytest.raises(PoolError, match=rf"{name}\.json: malformed JSON at line \d+ column \d+"):
+        load_pool(root, version)
+
+
+def test_truncated_large_table(copy):
+    root, version = copy
+    p = table(root, version, "sample_data")
+    text = open(p).read()
+    open(p, "w").write(text[: len(text) // 2])
+    with pytest.raises(PoolError, match=r"sample_data\.json: malformed JSON"):
+        load_pool(root, version)
+
+
+def test_record_missing_a_field_small_table(copy):
+    root, version = copy
+    recs = edit(root, version, "scene", lambda r: r[2].pop("description"))
+    with pytest.raises(PoolError) as e:
+        load_pool(root, version)
+    assert e.value.token == recs[2]["token"] and e.value.field == "description"
+    assert "scene.json" in str(e.value)
+
+
+def test_record_missing_a_field_large_table(copy):
+    root, version = copy
+    recs = edit(root, version, "sample_data", lambda r: r[7].pop("ego_pose_token"))
+    with pytest.raises(PoolError) as e:
+        load_pool(root, version)
+    assert e.value.token == recs[7]["token"] and e.value.field == "ego_pose_token"
+    assert "sample_data.json" in str(e.value)
+
+
+def test_dangling_ego_pose_token(copy):
+    root, version = copy
+
+    def f(recs):
+        lidar_key = [r for r in recs if r["is_key_frame"] and "LIDAR_TOP" in r["filename"]]
+        lidar_key[3]["ego_pose_token"] = "deadbeef"
+    recs = edit(root, version, "sample_data", f)
+    bad = [r for r in recs if r["ego_pose_token"] == "deadbeef"][0]
+    with pytest.raises(PoolError, match="deadbeef") as e:
+        load_pool(root, version)
+    assert e.value.token == bad["token"] and e.value.field == "ego_pose_token"
+
+
+def test_dangling_log_token(copy):
+    root, version = copy
+    recs = edit(root, version, "scene", lambda r: r[1].update(log_token="nolog"))
+    with pytest.raises(PoolError, match="nolog") as e:
+        load_pool(root, version)
+    assert e.value.token == recs[1]["token"] and e.value.field == "log_token"
+
+
+def test_broken_sample_chain(copy):
+    root, version = copy
+    recs = edit(root, version, "sample", lambda r: r[5].update(next="elsewhere"))
+    with pytest.raises(PoolError, match="sample chain of scene-0001 is broken") as e:
+        load_pool(root, version)
+    assert e.value.token == recs[5]["token"] and e.value.field == "next"
+
+
+def test_sample_without_lidar(copy):
+    root, version = copy
+    samples = json.load(open(table(root, version, "sample")))
+    target = samples[4]["token"]
+    edit(root, version, "sample_data",
+         lambda r: r.__setitem__(slice(None), [x for x in r if not (x["sample_token"] == target and x["is_key_frame"]
+                                                                   and "LIDAR_TOP" in x["filename"])]))
+    with pytest.raises(PoolError, match="no LIDAR_TOP key-frame") as e:
+        load_pool(root, version)
+    assert e.value.token == target
+
+
+def test_malformed_can_file(copy):
+    root, version = copy
+    p = os.path.join(root, "can_bus", "scene-0001_pose.json")
+    msgs = json.load(open(p))
+    del msgs[3]["vel"]
+    json.dump(msgs, open(p, "w"))
+    with pytest.raises(PoolError, match=r"scene-0001_pose\.json.*message #3.*'vel'"):
+        load_pool(root, version)
+
+
+def test_streaming_reader_across_tiny_chunks(dataset):
+    root, version, _ = dataset
+    p = table(root, version, "sample_data")
+    schema = pa.schema([("token", pa.string()), ("timestamp", pa.int64()), ("is_key_frame", pa.bool_())])
+    small = read_columns(p, schema, chunk_bytes=97)
+    big = read_columns(p, schema)
+    ref = json.load(open(p))
+    assert small.column("token").to_pylist() == big.column("token").to_pylist() == [r["token"] for r in ref]
+    assert small.column("timestamp").to_pylist() == [r["timestamp"] for r in ref]
+
+
+def test_compact_json_is_read_too(dataset, tmp_path):
+    root, version, _ = dataset
+    ref = json.load(open(table(root, version, "ego_pose")))
+    p = tmp_path / "ego_pose.json"
+    p.write_text(json.dumps(ref, separators=(",", ":")))
+    schema = pa.schema([("token", pa.string()), ("translation", pa.list_(pa.float64()))])
+    t = read_columns(str(p), schema, chunk_bytes=1000)
+    assert t.column("translation").to_pylist() == [r["translation"] for r in ref]
