@@ -140,9 +140,40 @@ def _to_lidar(points_global, ego_xy, ego_yaw):
     return np.stack([-ey, ex, points_global[:, 2] - LIDAR_T[2]], -1)
 
 
-def build_dataset(dataroot: str, version: str = VERSION, lidar: bool = True, seed: int = 0) -> Truth:
-    """Write the test dataset under ``dataroot`` and return the known answers."""
+def random_scenes(n: int, seed: int = 0, first: int = 100) -> list[SceneSpec]:
+    """``n`` more scenes with random manoeuvres, speeds, conditions and splits (about 70/30 train/val)."""
+    rng = np.random.default_rng(seed + 12345)
+    conds = ["Day, clear", "Rain, wet road", "Night, dark street", "Night, rain, glare"]
+    out = []
+    for i in range(n):
+        kind = rng.choice(["straight", "left", "right", "lanes", "creep"], p=[0.45, 0.17, 0.17, 0.13, 0.08])
+        v = float(rng.uniform(3.0, 14.0))
+        if kind == "straight":
+            path = (lambda v: lambda t: path_straight(t, v))(v)
+        elif kind in ("left", "right"):
+            sign = 1.0 if kind == "left" else -1.0
+            t_on, r = float(rng.uniform(2.0, 12.0)), float(rng.uniform(8.0, 20.0))
+            path = (lambda sign, v, t_on, r: lambda t: path_turn(t, sign, min(v, 8.0), t_on, r))(sign, v, t_on, r)
+        elif kind == "lanes":
+            path = (lambda v: lambda t: path_lane_changes(t, v))(v)
+        else:
+            path = (lambda v: lambda t: path_creep(t, v))(float(rng.uniform(0.1, 1.0)))
+        cond = conds[int(rng.choice(4, p=[0.6, 0.2, 0.15, 0.05]))]
+        out.append(SceneSpec(f"scene-{first + i:04d}", f"{cond}, {kind}", path,
+                             can=bool(rng.random() < 0.7), split="train" if rng.random() < 0.7 else "val",
+                             origin=(float(rng.uniform(-2000, 2000)), float(rng.uniform(-2000, 2000)),
+                                     float(rng.uniform(-3.1, 3.1)))))
+    return out
+
+
+def build_dataset(dataroot: str, version: str = VERSION, lidar: bool = True, seed: int = 0,
+                  extra_scenes: int = 0) -> Truth:
+    """Write the test dataset under ``dataroot`` and return the known answers.
+
+    ``extra_scenes`` adds that many random scenes (see :func:`random_scenes`) after the six fixed ones.
+    """
     rng = np.random.default_rng(seed)
+    scenes = list(SCENES) + random_scenes(extra_scenes, seed)
     w = NuScenesWriter(dataroot, version, namespace=f"test-{seed}")
     lidar_sensor = w.add_sensor("LIDAR_TOP", "lidar")
     cam_sensor = w.add_sensor("CAM_FRONT", "camera")
@@ -153,7 +184,7 @@ def build_dataset(dataroot: str, version: str = VERSION, lidar: bool = True, see
     w.add_map(logs, np.full((64, 64), 255, dtype=np.uint8))
     truth = Truth()
     t_start = T0_US
-    for k, spec in enumerate(SCENES):
+    for k, spec in enumerate(scenes):
         n = spec.n_keyframes
         t_key = np.arange(n) * KEYFRAME_DT
         xy, yaw, speed, accel, yaw_rate = _pose(spec, t_key)
@@ -217,7 +248,7 @@ def build_dataset(dataroot: str, version: str = VERSION, lidar: bool = True, see
         t_start = int(ts[-1]) + 60_000_000
     w.write()
     splits: dict[str, list[str]] = {}
-    for spec in SCENES:
+    for spec in scenes:
         if spec.split:
             splits.setdefault(spec.split, []).append(spec.name)
     atomic_write_json(os.path.join(dataroot, version, "splits.json"), splits, indent=None)

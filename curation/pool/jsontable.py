@@ -14,6 +14,7 @@ import os
 import re
 from collections.abc import Callable
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.json as paj
@@ -72,11 +73,85 @@ def _chunks(path: str, chunk_bytes: int):
                             f"(ends with {tail[-40:]!r})", path=path)
 
 
+class Prefilter:
+    """A vectorised byte-level record filter applied before Arrow parses a chunk.
+
+    ``flag=(key, literal)`` keeps records holding ``"key": literal`` (e.g. ``("is_key_frame", b"true")``);
+    ``tokens=(key, values)`` keeps records whose string ``key`` is one of ``values`` (32-character
+    nuScenes tokens). Records are lines of the newline-delimited chunk; nothing loops per record
+    in Python. A chunk the filter cannot read (an unexpected layout) is passed through whole, so
+    the result never depends on the filter, only the speed does.
+    """
+
+    def __init__(self, flag: tuple[str, bytes] | None = None, tokens: tuple[str, object] | None = None):
+        self.flag = flag
+        self.token_key = None
+        if tokens is not None:
+            key, values = tokens
+            vals = np.unique(np.asarray([str(v) for v in values], dtype="S32"))
+            self.token_key, self.token_values = key, vals
+
+    def __call__(self, body: bytes) -> bytes:
+        """Keep the matching records of an array body (records end at their closing brace)."""
+        arr = np.frombuffer(body, dtype=np.uint8)
+        ends = np.flatnonzero(arr == ord("}"))
+        if not len(ends):
+            return body
+        starts = np.concatenate([[0], ends[:-1] + 1])
+        keep = np.ones(len(starts), dtype=bool)
+        if self.flag is not None:
+            key, lit = self.flag
+            pos = np.concatenate([_find(arr, pat) for pat in _variants(body, key, lit)])
+            hit = np.zeros(len(starts), dtype=bool)
+            hit[np.searchsorted(ends, pos)] = True
+            keep &= hit
+        if self.token_key is not None:
+            pos = np.sort(np.concatenate([_find(arr, pat) + len(pat)
+                                          for pat in _variants(body, self.token_key, b'"')]))
+            rec = np.searchsorted(ends, pos)
+            if len(pos) != len(starts) or (rec != np.arange(len(starts))).any() or \
+                    (pos + 32 >= len(arr)).any() or (arr[np.minimum(pos + 32, len(arr) - 1)] != ord('"')).any():
+                return body  # not one 32-character token per record: let Arrow read everything
+            toks = arr[pos[:, None] + np.arange(32)[None, :]].copy().view("S32").ravel()
+            keep &= np.isin(toks, self.token_values)
+        if keep.all():
+            return body
+        mask = np.repeat(keep, ends - starts + 1)
+        return arr[: len(mask)][mask].tobytes()
+
+
+def _variants(body: bytes, key: str, lit: bytes) -> list[bytes]:
+    """The spellings of ``"key": lit`` (with and without a space) seen in the first records of
+    ``body``; both when neither is seen there."""
+    pats = [f'"{key}": '.encode() + lit, f'"{key}":'.encode() + lit]
+    head = body[: 1 << 16]
+    seen = [p for p in pats if head.find(p) >= 0]
+    return seen if len(seen) == 1 else pats
+
+
+def _find(arr: np.ndarray, pat: bytes) -> np.ndarray:
+    """Start offsets of every occurrence of ``pat`` in the byte array, vectorised (anchored on its
+    rarest byte)."""
+    if len(arr) < len(pat):
+        return np.zeros(0, dtype=np.int64)
+    p = np.frombuffer(pat, dtype=np.uint8)
+    freq = np.bincount(arr[:: max(1, len(arr) // 1_000_000)], minlength=256)[p]
+    a = int(np.argmin(freq))
+    cand = np.flatnonzero(arr == p[a]) - a
+    cand = cand[(cand >= 0) & (cand + len(p) <= len(arr))]
+    for i, b in enumerate(p):
+        if i != a and len(cand):
+            cand = cand[arr[cand + i] == b]
+    return cand.astype(np.int64)
+
+
 def read_columns(path: str, schema: pa.Schema, keep: Callable[[pa.Table], pa.Array] | None = None,
-                 chunk_bytes: int = CHUNK_BYTES) -> pa.Table:
+                 chunk_bytes: int = CHUNK_BYTES, prefilter: Prefilter | None = None) -> pa.Table:
     """Stream a large table: only ``schema``'s columns, only the rows where ``keep`` is true.
 
-    Every record must hold every field of ``schema``; a missing one raises naming the token.
+    ``prefilter`` drops records before parsing (speed only: ``keep`` must select the same rows or
+    fewer). Every parsed record must hold every field of ``schema``; a missing one raises naming the
+    token.
     """
     if not os.path.exists(path):
         raise PoolError("table not found", path=path)
@@ -85,11 +160,18 @@ def read_columns(path: str, schema: pa.Schema, keep: Callable[[pa.Table], pa.Arr
     parts: list[pa.Table] = []
     try:
         for raw in _chunks(path, chunk_bytes):
-            body = raw.translate(None, b"\r\n").lstrip(b" \t,")
+            body = raw.lstrip(b" \t\r\n,")
             if not body:
                 continue
-            ndjson = _RECORD_SEP.sub(b"}\n{", body)
-            t = paj.read_json(io.BytesIO(ndjson), read_options=ropts, parse_options=opts)
+            small = prefilter(body) if prefilter is not None else body
+            if not small.strip(b" \t\r\n,"):
+                continue
+            try:
+                t = paj.read_json(io.BytesIO(_ndjson(small)), read_options=ropts, parse_options=opts)
+            except pa.ArrowInvalid:
+                if small is body:
+                    raise
+                t = paj.read_json(io.BytesIO(_ndjson(body)), read_options=ropts, parse_options=opts)
             for name in schema.names:
                 col = t.column(name)
                 if col.null_count:
@@ -104,6 +186,15 @@ def read_columns(path: str, schema: pa.Schema, keep: Callable[[pa.Table], pa.Arr
     if not parts:
         return schema.empty_table()
     return pa.concat_tables(parts)
+
+
+def _ndjson(body: bytes) -> bytes:
+    """An array body of flat records as newline-delimited JSON (raw newlines never occur in JSON
+    strings, so removing them is safe)."""
+    nd = body.translate(None, b"\r\n").lstrip(b" \t,").replace(b"},{", b"}\n{")
+    if b"}," in nd:  # separators with whitespace: the general (slower) rewrite
+        nd = _RECORD_SEP.sub(b"}\n{", nd)
+    return nd
 
 
 def _explain(path: str, exc: Exception) -> PoolError:

@@ -17,7 +17,7 @@ import pyarrow.compute as pc
 from curation.errors import PoolError
 from curation.pool import rules, splits
 from curation.pool.contract import Pool, PoolSource
-from curation.pool.jsontable import read_columns, read_small
+from curation.pool.jsontable import Prefilter, read_columns, read_small
 
 LIDAR_CHANNEL = "LIDAR_TOP"
 
@@ -102,7 +102,8 @@ def load_nuscenes(dataroot: str, version: str, splits_file: str | None = None,
     sd = read_columns(path("sample_data"), _SAMPLE_DATA,
                       keep=lambda t: pc.and_(t.column("is_key_frame"),
                                              pc.is_in(t.column("calibrated_sensor_token"),
-                                                      value_set=lidar_cal_arr)))
+                                                      value_set=lidar_cal_arr)),
+                      prefilter=Prefilter(flag=("is_key_frame", b"true")))
     sd_tok = sd.column("token").to_numpy(zero_copy_only=False)
     sd_sample = sd.column("sample_token").to_numpy(zero_copy_only=False)
     _dangling(path("sample_data"), sd_tok, "sample_token", sd_sample, samples["token"])
@@ -121,7 +122,8 @@ def load_nuscenes(dataroot: str, version: str, splits_file: str | None = None,
     filenames = sd.column("filename").to_numpy(zero_copy_only=False)[pos]
 
     need = pa.array(list(ego_tok), type=pa.string())
-    ep = read_columns(path("ego_pose"), _EGO_POSE, keep=lambda t: pc.is_in(t.column("token"), value_set=need))
+    ep = read_columns(path("ego_pose"), _EGO_POSE, keep=lambda t: pc.is_in(t.column("token"), value_set=need),
+                      prefilter=Prefilter(tokens=("token", ego_tok)))
     ep_tok = ep.column("token").to_numpy(zero_copy_only=False)
     _dangling(path("sample_data"), sd_tok[pos], "ego_pose_token", ego_tok, ep_tok)
     ep_pos = pd.Index(ep_tok).get_indexer(pd.Index(ego_tok))

@@ -5,6 +5,7 @@ import os
 import shutil
 
 import pyarrow as pa
+import pyarrow.compute  # noqa: F401
 import pytest
 
 from curation.errors import PoolError
@@ -156,3 +157,22 @@ def test_compact_json_is_read_too(dataset, tmp_path):
     schema = pa.schema([("token", pa.string()), ("translation", pa.list_(pa.float64()))])
     t = read_columns(str(p), schema, chunk_bytes=1000)
     assert t.column("translation").to_pylist() == [r["translation"] for r in ref]
+
+
+@pytest.mark.parametrize("fmt", [dict(indent=0), dict(), dict(separators=(",", ":")), dict(indent=2)])
+def test_prefilters_select_the_same_rows_in_every_layout(dataset, tmp_path, fmt):
+    from curation.pool.jsontable import Prefilter
+    root, version, _ = dataset
+    sd = json.load(open(table(root, version, "sample_data")))
+    ep = json.load(open(table(root, version, "ego_pose")))
+    (tmp_path / "sd.json").write_text(json.dumps(sd, **fmt))
+    (tmp_path / "ep.json").write_text(json.dumps(ep, **fmt))
+    schema = pa.schema([("token", pa.string()), ("is_key_frame", pa.bool_())])
+    got = read_columns(str(tmp_path / "sd.json"), schema, chunk_bytes=4096,
+                       keep=lambda t: t.column("is_key_frame"), prefilter=Prefilter(flag=("is_key_frame", b"true")))
+    assert got.column("token").to_pylist() == [r["token"] for r in sd if r["is_key_frame"]]
+    want = [r["token"] for r in ep[::7]]
+    got = read_columns(str(tmp_path / "ep.json"), pa.schema([("token", pa.string())]), chunk_bytes=3000,
+                       keep=lambda t: pa.compute.is_in(t.column("token"), value_set=pa.array(want)),
+                       prefilter=Prefilter(tokens=("token", want)))
+    assert got.column("token").to_pylist() == want
