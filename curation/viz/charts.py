@@ -1,0 +1,224 @@
+"""Altair charts of selections, scores and benchmarks. Every function returns an ``alt.Chart``
+(or a layered/concatenated chart); :func:`save_png` writes any of them offline with vl-convert.
+
+Inputs are the library's own tables: a ``Selection.allocation`` (subset, category, available, P,
+quota, picked), a scores frame (index clip_id; DE, SC, AU, their ``*_norm`` and ``score``), a
+bench ``results.parquet`` (strategy, budget, seed, metric, value).
+"""
+
+from __future__ import annotations
+
+import os
+
+import altair as alt
+import numpy as np
+import pandas as pd
+
+from curation.errors import ActiveADError
+
+SUBSET_ORDER = ["DS", "DR", "NS", "NR"]
+CATEGORY_ORDER = ["S", "L", "R", "O"]
+ALLOC_COLUMNS = ("subset", "category", "available", "quota", "picked")
+CRITERIA = ("DE", "SC", "AU")
+RESULT_COLUMNS = ("strategy", "budget", "seed", "metric", "value")
+
+
+class ChartError(ActiveADError):
+    """A table handed to a chart lacks what the chart draws."""
+
+
+def _need(df: pd.DataFrame, cols, what: str) -> None:
+    missing = [c for c in cols if c not in df.columns]
+    if missing:
+        raise ChartError(f"{what}: column(s) {missing} missing (have {list(df.columns)})")
+
+
+# ------------------------------------------------------------------ selection
+def allocation_long(allocation: pd.DataFrame) -> pd.DataFrame:
+    """The allocation as long rows (subset, category, leaf, kind ∈ available/quota/picked, clips)."""
+    _need(allocation, ALLOC_COLUMNS, "allocation")
+    a = allocation.copy()
+    a["leaf"] = a["subset"].astype(str) + "/" + a["category"].astype(str)
+    long = a.melt(id_vars=["subset", "category", "leaf"], value_vars=["available", "quota", "picked"],
+                  var_name="kind", value_name="clips")
+    long["clips"] = long["clips"].astype(int)
+    return long
+
+
+def allocation_chart(allocation: pd.DataFrame, gamma: float, n: int | None = None,
+                     tau_c: float | None = None) -> alt.Chart:
+    """Bars per subset × category: clips available, quota and picked; γ (and n0, τc) in the title."""
+    long = allocation_long(allocation)
+    title = f"Ego-Diversity allocation, γ = {gamma:g}"
+    if n is not None:
+        title += f", n0 = {int(n)}"
+    if tau_c is not None:
+        title += f", τc = {tau_c:g}"
+    base = alt.Chart(long).encode(
+        x=alt.X("kind:N", title=None, sort=["available", "quota", "picked"], axis=alt.Axis(labels=False, ticks=False)),
+        y=alt.Y("clips:Q", title="clips"),
+        color=alt.Color("kind:N", sort=["available", "quota", "picked"],
+                        scale=alt.Scale(range=["#bbbbbb", "#4c78a8", "#e45756"]), title=None),
+        tooltip=["subset", "category", "kind", "clips"],
+    )
+    bars = base.mark_bar()
+    text = base.mark_text(dy=-6, fontSize=9).encode(text="clips:Q")
+    return (bars + text).properties(width=60, height=140).facet(
+        column=alt.Column("category:N", sort=CATEGORY_ORDER, title="category"),
+        row=alt.Row("subset:N", sort=SUBSET_ORDER, title="subset"),
+    ).properties(title=title).resolve_scale(y="independent")
+
+
+def speed_chart(clips: pd.DataFrame, picked_ids=(), max_clips: int = 20000) -> alt.Chart:
+    """avg_speed (m/s) of every clip per leaf (subset/category), the picked clips marked in red.
+
+    ``clips`` is ``pool.clips`` (category for the τc in use); ``picked_ids`` the selected clip ids.
+    """
+    _need(clips, ("subset", "category", "avg_speed"), "clips")
+    c = clips[["subset", "category", "avg_speed"]].copy()
+    c["clip_id"] = clips.index.astype(str)
+    c["leaf"] = c["subset"].astype(str) + "/" + c["category"].astype(str)
+    c["picked"] = c["clip_id"].isin(set(map(str, picked_ids)))
+    if len(c) > max_clips:  # keep every picked clip, thin the rest deterministically
+        rest = c[~c["picked"]]
+        c = pd.concat([c[c["picked"]], rest.iloc[:: int(np.ceil(len(rest) / max_clips))]])
+    leaves = [f"{s}/{k}" for s in SUBSET_ORDER for k in CATEGORY_ORDER if f"{s}/{k}" in set(c["leaf"])]
+    base = alt.Chart(c).encode(
+        x=alt.X("avg_speed:Q", title="average speed (m/s)"),
+        y=alt.Y("leaf:N", sort=leaves, title="subset/category"),
+        tooltip=["clip_id", "leaf", alt.Tooltip("avg_speed:Q", format=".2f"), "picked"],
+    )
+    every = base.mark_tick(color="#999999", opacity=0.6, thickness=1)
+    picked = base.transform_filter("datum.picked").mark_point(color="#e45756", filled=True, size=50)
+    return (every + picked).properties(width=420, height=max(60, 22 * len(leaves)),
+                                       title=f"speed per leaf, {int(c['picked'].sum())} picked clips marked")
+
+
+# ------------------------------------------------------------------ criteria
+def _scores_frame(scores: pd.DataFrame) -> pd.DataFrame:
+    _need(scores, CRITERIA, "scores")
+    s = scores.copy()
+    s["clip_id"] = s.index.astype(str)
+    return s
+
+
+def criteria_distributions(scores: pd.DataFrame, bins: int = 30) -> alt.Chart:
+    """A histogram of each raw criterion (DE m, SC, AU) over the scored clips."""
+    s = _scores_frame(scores)
+    cols = [c for c in (*CRITERIA, "score") if c in s.columns]
+    long = s.melt(id_vars=["clip_id"], value_vars=cols, var_name="criterion", value_name="value")
+    return alt.Chart(long).mark_bar(color="#4c78a8").encode(
+        x=alt.X("value:Q", bin=alt.Bin(maxbins=bins), title=None),
+        y=alt.Y("count():Q", title="clips"),
+    ).properties(width=180, height=120).facet(
+        column=alt.Column("criterion:N", sort=list(cols), title=None)
+    ).resolve_scale(x="independent", y="independent").properties(title="criteria distributions")
+
+
+def de_sc_scatter(scores: pd.DataFrame, top_n: int | None = None) -> alt.Chart:
+    """DE (m) × SC per clip, coloured by AU; with ``top_n`` the combined score's top n are circled."""
+    s = _scores_frame(scores)
+    if top_n is not None and "score" in s.columns:
+        s["top"] = s["clip_id"].isin(top_ids(scores, "score", top_n))
+    else:
+        s["top"] = False
+    tips = ["clip_id", *[alt.Tooltip(f"{c}:Q", format=".3f") for c in CRITERIA]]
+    if "score" in s.columns:
+        tips.append(alt.Tooltip("score:Q", format=".3f"))
+    pts = alt.Chart(s).mark_circle(size=45, opacity=0.85).encode(
+        x=alt.X("DE:Q", title="DE (m)"), y=alt.Y("SC:Q", title="SC"),
+        color=alt.Color("AU:Q", scale=alt.Scale(scheme="viridis"), title="AU"), tooltip=tips)
+    ring = alt.Chart(s).transform_filter("datum.top").mark_point(size=140, color="#e45756", strokeWidth=1.5) \
+        .encode(x="DE:Q", y="SC:Q")
+    return (pts + ring).properties(width=360, height=280, title="DE × SC, colour AU")
+
+
+def top_ids(scores: pd.DataFrame, column: str, n: int) -> list[str]:
+    """The n clip ids with the largest ``column`` (ties by clip id), as the selection orders them."""
+    _need(scores, (column,), "scores")
+    t = pd.DataFrame({"v": scores[column].to_numpy(dtype=float), "id": scores.index.astype(str)})
+    t = t.sort_values(["v", "id"], ascending=[False, True], kind="mergesort")
+    return t["id"].iloc[: max(int(n), 0)].tolist()
+
+
+def overlap_table(scores: pd.DataFrame, n: int) -> pd.DataFrame:
+    """|top-n(a) ∩ top-n(b)| for a, b in DE, SC, AU, mixture (the combined ``score``); long rows."""
+    sets = {c: set(top_ids(scores, c, n)) for c in CRITERIA}
+    sets["mixture"] = set(top_ids(scores, "score", n))
+    names = list(sets)
+    rows = [{"a": a, "b": b, "overlap": len(sets[a] & sets[b])} for a in names for b in names]
+    return pd.DataFrame(rows)
+
+
+def overlap_chart(scores: pd.DataFrame, n: int) -> alt.Chart:
+    """Heat map of the pairwise overlap of the DE/SC/AU/mixture top-n clip sets."""
+    t = overlap_table(scores, n)
+    order = [*CRITERIA, "mixture"]
+    base = alt.Chart(t).encode(x=alt.X("a:N", sort=order, title=None), y=alt.Y("b:N", sort=order, title=None))
+    heat = base.mark_rect().encode(color=alt.Color("overlap:Q", scale=alt.Scale(scheme="blues", domain=[0, max(n, 1)]),
+                                                   title="clips"))
+    text = base.mark_text(fontSize=13).encode(
+        text="overlap:Q",
+        color=alt.condition(f"datum.overlap > {max(n, 1) / 2}", alt.value("white"), alt.value("black")))
+    return (heat + text).properties(width=220, height=220, title=f"overlap of top-{int(n)} sets")
+
+
+# ------------------------------------------------------------------ benchmarks
+def check_results(results: pd.DataFrame, where: str = "results") -> pd.DataFrame:
+    """Validate a bench results table (strategy, budget, seed, metric, value)."""
+    _need(results, RESULT_COLUMNS, where)
+    bad = ~np.isfinite(pd.to_numeric(results["value"], errors="coerce").to_numpy(dtype=float))
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ChartError(f"{where}: field 'value' is not a finite number at row {i} ({results['value'].iloc[i]!r})")
+    return results
+
+
+def summary_table(results: pd.DataFrame, metric: str | None = None) -> pd.DataFrame:
+    """Mean and std over seeds per strategy × budget (× metric), one row each."""
+    r = check_results(results)
+    if metric is not None:
+        r = r[r["metric"] == metric]
+    g = r.groupby(["metric", "strategy", "budget"], observed=True)["value"]
+    return g.agg(mean="mean", std="std", seeds="count").reset_index()
+
+
+def metric_budget_chart(results: pd.DataFrame, metric: str) -> alt.Chart:
+    """Mean ``metric`` over seeds vs budget per strategy, with a band of ± one std."""
+    t = summary_table(results, metric)
+    if t.empty:
+        have = sorted(set(results["metric"]))
+        raise ChartError(f"results: field 'metric' has no rows '{metric}' (have {have})")
+    t["std"] = t["std"].fillna(0.0)
+    t["lo"], t["hi"] = t["mean"] - t["std"], t["mean"] + t["std"]
+    base = alt.Chart(t).encode(x=alt.X("budget:Q", title="budget"),
+                               color=alt.Color("strategy:N", title="strategy"))
+    line = base.mark_line(point=True).encode(
+        y=alt.Y("mean:Q", title=metric, scale=alt.Scale(zero=False)),
+        tooltip=["strategy", "budget", alt.Tooltip("mean:Q", format=".4f"), alt.Tooltip("std:Q", format=".4f"), "seeds"])
+    band = base.mark_area(opacity=0.15).encode(y="lo:Q", y2="hi:Q")
+    return (band + line).properties(width=380, height=240, title=f"{metric} vs budget")
+
+
+# ------------------------------------------------------------------ export
+def to_png(chart: alt.TopLevelMixin, scale: float = 1.0) -> bytes:
+    """PNG bytes of a chart, rendered offline by vl-convert."""
+    import vl_convert as vlc
+
+    return vlc.vegalite_to_png(chart.to_json(), scale=scale)
+
+
+def save_png(chart: alt.TopLevelMixin, path: str, scale: float = 1.0) -> str:
+    """Write ``chart`` as a PNG at ``path`` atomically; returns the path."""
+    data = to_png(chart, scale)
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    tmp = os.path.join(d, f".{os.path.basename(path)}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    return path

@@ -1,0 +1,85 @@
+"""Export a label manifest, as an app script: the same manifest ``activead select <strategy>`` writes.
+
+    python notebooks/export_manifest.py --strategy diversity --fraction 0.1 --gamma 0.5 --tau-c 4 --out M.json
+    python notebooks/export_manifest.py --strategy activead --outputs O.npz --labeled M0.json --n 20 --out M1.json
+    marimo run notebooks/export_manifest.py      (the same with controls)
+
+Pool flags as the CLI: --dataroot, --version, --splits, --split; without --dataroot the default pool.
+"""
+
+import marimo
+
+__generated_with = "0.26.0"
+app = marimo.App(width="medium", app_title="activead: export a manifest")
+
+with app.setup:
+    import marimo as mo
+
+    from curation.viz import notebook as nb
+
+
+@app.cell
+def _():
+    args = nb.notebook_args(mo, {**nb.POOL_ARGS, "strategy": "diversity", "n": 0, "fraction": 0.1, "gamma": 0.5,
+                                 "tau_c": 4.0, "seed": 0, "outputs": None, "labeled": None, "alpha": 1.0,
+                                 "beta": 1.0, "eps_a": 0.5, "delta_d": 3.0, "use": "DE,SC,AU", "max_iter": 300,
+                                 "allow_fewer": False, "force": False, "out": None})
+    nb.check_choice("strategy", args["strategy"], list(nb.STRATEGY_COMMANDS))
+    return (args,)
+
+
+@app.cell
+def _(args):
+    strategy = mo.ui.dropdown(list(nb.STRATEGY_COMMANDS), value=args["strategy"], label="strategy")
+    fraction = mo.ui.slider(0.01, 1.0, step=0.01, value=float(args["fraction"]), label="fraction",
+                            show_value=True)
+    n_box = mo.ui.number(start=0, stop=10**7, step=1, value=int(args["n"]), label="or n clips (0: use fraction)")
+    gamma = mo.ui.slider(0.0, 1.0, step=0.05, value=float(args["gamma"]), label="γ", show_value=True)
+    tau_c = mo.ui.slider(1.0, 10.0, step=0.5, value=float(args["tau_c"]), label="τc", show_value=True)
+    outputs_box = mo.ui.text(value=args["outputs"] or "", label="outputs .npz (planning strategies)")
+    labeled_box = mo.ui.text(value=args["labeled"] or "", label="previous round's manifest")
+    out_box = mo.ui.text(value=args["out"] or "manifest.json", label="write to")
+    write_button = mo.ui.run_button(label="write manifest")
+    mo.vstack([mo.hstack([strategy, fraction, n_box], justify="start"),
+               mo.hstack([gamma, tau_c], justify="start"),
+               mo.hstack([outputs_box, labeled_box]), mo.hstack([out_box, write_button])])
+    return fraction, gamma, labeled_box, n_box, out_box, outputs_box, strategy, tau_c, write_button
+
+
+@app.cell
+def _(args, fraction, gamma, labeled_box, n_box, outputs_box, strategy, tau_c):
+    from curation.outputs import load_outputs
+
+    pool = nb.open_pool(args["dataroot"], args["version"], args["splits"], args["split"], tau_c=float(tau_c.value))
+    labeled, round_no = nb.labeled_and_round(pool, labeled_box.value, bool(args["force"]))
+    n = int(n_box.value) if int(n_box.value) > 0 else nb.budget_from_fraction(len(pool), float(fraction.value))
+    outputs = load_outputs(outputs_box.value) if outputs_box.value else None
+    use = tuple(p.strip() for p in str(args["use"]).split(",") if p.strip())
+    selection = nb.select_by_command(pool, strategy.value, n, labeled, outputs, gamma=float(gamma.value),
+                                     seed=int(args["seed"]), alpha=float(args["alpha"]), beta=float(args["beta"]),
+                                     eps_a=float(args["eps_a"]), delta_d=float(args["delta_d"]), use=use,
+                                     max_iter=int(args["max_iter"]), allow_fewer=bool(args["allow_fewer"]))
+    mo.vstack([mo.md(f"**{selection.strategy}**: {len(selection.ids)} of {len(pool) - len(labeled)} unlabeled "
+                     f"clips, round {round_no}"),
+               mo.ui.table(nb.selected_table(pool, selection.ids), selection=None, page_size=10)])
+    return labeled, pool, round_no, selection
+
+
+@app.cell
+def _(args, labeled, out_box, outputs_box, pool, round_no, selection, write_button):
+    from curation.manifest import manifest_from_selection, write_manifest
+
+    written = None
+    if write_button.value or (args["out"] and not nb.running_as_app(mo)):
+        manifest = manifest_from_selection(pool, selection, labeled, round=round_no,
+                                           outputs_path=outputs_box.value or None)
+        write_manifest(out_box.value, manifest)
+        written = out_box.value
+        if not nb.running_as_app(mo):
+            print(f"{manifest.strategy}: selected {len(manifest.selected)} clips (round {manifest.round}) -> {written}")
+    mo.md(f"wrote `{written}`") if written else None
+    return (written,)
+
+
+if __name__ == "__main__":
+    app.run()

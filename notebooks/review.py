@@ -1,0 +1,143 @@
+"""Review the planning criteria: planner outputs (a file, a checkpoint, or the first round trained
+here), α/β controls, the ranked clips with DE/SC/AU, their distributions and the overlap of the
+DE/SC/AU/mixture top-n, and the chosen clip in the embedded viser view.
+
+    marimo run notebooks/review.py -- --outputs O.npz [--labeled M.json]
+    python notebooks/review.py --dataroot D --version V --outputs O.npz --alpha 1 --beta 1 --top 10
+"""
+
+import marimo
+
+__generated_with = "0.26.0"
+app = marimo.App(width="full", app_title="activead: review")
+
+with app.setup:
+    import marimo as mo
+
+    from curation.viz import charts
+    from curation.viz import notebook as nb
+
+
+@app.cell
+def _():
+    args = nb.notebook_args(mo, {**nb.POOL_ARGS, "outputs": None, "checkpoint": None, "planner": "lidar-bev",
+                                 "labeled": None, "alpha": 1.0, "beta": 1.0, "top": 10, "seed": 0,
+                                 "train_fraction": 0.1, "gamma": 0.5, "cache": None, "viewer": True})
+    return (args,)
+
+
+@app.cell
+def _(args):
+    pool = nb.open_pool(args["dataroot"], args["version"], args["splits"], args["split"])
+    return (pool,)
+
+
+@app.cell
+def _(args):
+    outputs_box = mo.ui.text(value=args["outputs"] or "", label="outputs .npz", full_width=True)
+    ckpt_box = mo.ui.text(value=args["checkpoint"] or "", label="or a checkpoint", full_width=True)
+    train_button = mo.ui.run_button(label="or train the first round")
+    mo.vstack([mo.md("## Planner outputs"), mo.hstack([outputs_box, ckpt_box, train_button])])
+    return ckpt_box, outputs_box, train_button
+
+
+@app.cell
+def _(args, ckpt_box, outputs_box, pool, train_button):
+    import os
+
+    from curation.manifest import labeled_from
+    from curation.outputs import load_outputs
+    from curation.pool.default import activead_home
+
+    labeled = labeled_from(args["labeled"], pool) if args["labeled"] else []
+    outputs, source = None, None
+    if outputs_box.value:
+        outputs, source = load_outputs(outputs_box.value), outputs_box.value
+    elif ckpt_box.value:
+        from curation.planner import get_planner
+
+        fitted = get_planner(args["planner"]).load(ckpt_box.value)
+        unl = [c for c in pool.clip_ids if c not in set(labeled)]
+        outputs, source = fitted.predict(pool, unl), ckpt_box.value
+    elif train_button.value:
+        cache = args["cache"] or os.path.join(str(activead_home()), "app", "rounds")
+        manifest_path, path = nb.first_round(pool, cache, fraction=args["train_fraction"], gamma=args["gamma"],
+                                             planner=args["planner"], seed=int(args["seed"]))
+        labeled = labeled_from(manifest_path, pool)
+        outputs, source = load_outputs(path), path
+    mo.stop(outputs is None, mo.md("Give an outputs file or a checkpoint, or train the first round."))
+    candidates = nb.covered_clips(pool, outputs, labeled)
+    mo.md(f"outputs `{source}`: {outputs.n_frames} key frames; {len(candidates)} unlabeled clips scored, "
+          f"{len(labeled)} labeled")
+    return candidates, labeled, outputs
+
+
+@app.cell
+def _(args):
+    alpha = mo.ui.slider(0.0, 5.0, step=0.1, value=float(args["alpha"]), label="α (SC)", show_value=True)
+    beta = mo.ui.slider(0.0, 5.0, step=0.1, value=float(args["beta"]), label="β (AU)", show_value=True)
+    top = mo.ui.number(start=1, stop=100000, step=1, value=int(args["top"]), label="top n")
+    mo.hstack([alpha, beta, top], justify="start")
+    return alpha, beta, top
+
+
+@app.cell
+def _(alpha, beta, candidates, outputs, pool):
+    from curation.select import clip_scores
+
+    scores = clip_scores(pool, outputs, candidates, alpha=float(alpha.value), beta=float(beta.value))
+    ranked = scores.sort_values("rank")
+    return ranked, scores
+
+
+@app.cell
+def _(pool, ranked):
+    shown = ranked.join(pool.clips[["scene_name", "subset", "category", "avg_speed"]]).reset_index()
+    cols = ["rank", "clip_id", "scene_name", "subset", "category", "avg_speed", "DE", "SC", "AU", "score"]
+    table = mo.ui.table(shown[cols].round(4), selection="single", page_size=12, label="ranked clips")
+    mo.vstack([mo.md("## Ranked clips (L = DE + α·SC + β·AU)"), table])
+    return (table,)
+
+
+@app.cell
+def _(scores, top):
+    n = min(int(top.value), len(scores))
+    mo.vstack([
+        mo.md("## Criteria"),
+        charts.criteria_distributions(scores),
+        mo.hstack([charts.de_sc_scatter(scores, top_n=n), charts.overlap_chart(scores, n)]),
+    ])
+    return
+
+
+@app.cell
+def _(args, outputs, pool):
+    viewer = None
+    if args["viewer"] and nb.running_as_app(mo):
+        from curation.viz.scene3d import ClipViewer
+
+        viewer = ClipViewer(pool, outputs=outputs)
+    return (viewer,)
+
+
+@app.cell
+def _(labeled, pool, ranked, table, viewer):
+    chosen = str(table.value["clip_id"].iloc[0]) if len(table.value) else str(ranked.index[0])
+    view = None
+    if viewer is not None:
+        labels = None
+        from curation.oracle import Oracle
+
+        oracle = Oracle(pool)
+        if chosen in set(labeled) or oracle.is_free(chosen):
+            oracle.reveal([chosen]) if chosen in set(labeled) else None
+            labels = oracle.labels([chosen])
+        viewer.show_clip(chosen, labels=labels)
+        view = mo.Html(f'<iframe src="{viewer.url}" style="width:100%;height:640px;border:0"></iframe>')
+    mo.vstack([mo.md(f"## Clip `{chosen}` ({pool.clips.loc[chosen, 'scene_name']})"),
+               view or mo.md("(the 3D view runs under `marimo run`)")])
+    return (chosen,)
+
+
+if __name__ == "__main__":
+    app.run()

@@ -1,0 +1,162 @@
+"""Browser tests: Debian's Chromium, headless, driven by Playwright; servers started and stopped here.
+
+Screenshots go to test-artifacts/ at the repository root.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.integration.test_notebooks import synthetic_outputs
+
+pytestmark = [pytest.mark.integration, pytest.mark.browser]
+
+ROOT = Path(__file__).resolve().parents[2]
+ARTIFACTS = ROOT / "test-artifacts"
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+@pytest.fixture
+def browser_context(tmp_path):
+    if not os.path.exists(CHROMIUM):
+        pytest.fail(f"{CHROMIUM} not found: install it with `apt-get install -y chromium`")
+    from playwright.sync_api import sync_playwright
+
+    ARTIFACTS.mkdir(exist_ok=True)
+    with sync_playwright() as p:
+        ctx = p.chromium.launch_persistent_context(
+            str(tmp_path / "chromium-profile"), executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS,
+            viewport={"width": 1280, "height": 900})
+        try:
+            yield ctx
+        finally:
+            ctx.close()
+
+
+def test_viser_viewer_renders_and_changes_with_the_slider(dataset, browser_context):
+    from curation.pool import load_pool
+    from curation.viz.scene3d import ClipViewer
+
+    root, version, _ = dataset
+    pool = load_pool(root, version)
+    clip = pool.clips.index[pool.clips["scene_name"] == "scene-0002"][0]
+    viewer = ClipViewer(pool, clip, outputs=synthetic_outputs(pool))
+    try:
+        assert viewer.host == "127.0.0.1"
+        page = browser_context.new_page()
+        page.goto(viewer.url)
+        client = viewer.wait_for_client(timeout=60)
+        assert viewer.server.get_clients(), "no connected client"
+        page.wait_for_selector("canvas", timeout=60_000)
+        time.sleep(2.0)
+        viewer.set_frame(0)
+        time.sleep(1.0)
+        img0 = client.get_render(360, 480, transport_format="png", timeout=60)
+        viewer.slider.value = 20  # as the GUI would
+        deadline = time.monotonic() + 10
+        while viewer.frame != 20 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert viewer.frame == 20
+        time.sleep(1.0)
+        img1 = client.get_render(360, 480, transport_format="png", timeout=60)
+        page.screenshot(path=str(ARTIFACTS / "viser_frame20.png"))
+        from PIL import Image
+
+        Image.fromarray(img0[..., :3]).save(ARTIFACTS / "viser_render_frame0.png")
+        Image.fromarray(img1[..., :3]).save(ARTIFACTS / "viser_render_frame20.png")
+        for img in (img0, img1):
+            assert img.shape[:2] == (360, 480)
+            assert img[..., :3].std() > 5, "rendered image is blank"
+        diff = np.abs(img0[..., :3].astype(int) - img1[..., :3].astype(int)).mean()
+        assert diff > 1.0, f"frames 0 and 20 render the same (mean abs diff {diff:.3f})"
+    finally:
+        viewer.close()
+
+
+def _wait_http(url: str, proc: subprocess.Popen, timeout: float = 90.0) -> None:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if proc.poll() is not None:
+            raise AssertionError(f"server exited with {proc.returncode}: {proc.stdout.read() if proc.stdout else ''}")
+        try:
+            with urllib.request.urlopen(url, timeout=2) as r:
+                if r.status == 200:
+                    return
+        except OSError:
+            time.sleep(0.3)
+    raise AssertionError(f"{url} did not answer within {timeout:g} s")
+
+
+def _read_allocation(page) -> dict[str, tuple[int, int, int]]:
+    """leaf -> (available, quota, picked) as the page shows it."""
+    out = {}
+    for row in page.locator("table.activead-allocation tbody tr").all():
+        leaf = row.get_attribute("data-key")
+        vals = [int(row.locator(f'td[data-col="{c}"]').inner_text()) for c in ("available", "quota", "picked")]
+        out[leaf] = tuple(vals)
+    return out
+
+
+def _library_allocation(pool, n0: int, gamma: float) -> dict[str, tuple[int, int, int]]:
+    from curation.select import ego_diversity
+
+    a = ego_diversity(pool, n0, gamma=gamma).allocation
+    return {f"{r.subset}/{r.category}": (int(r.available), int(r.quota), int(r.picked)) for r in a.itertuples()}
+
+
+def test_ego_diversity_app_gamma_slider_changes_allocation(dataset, browser_context):
+    from curation.pool import load_pool
+    from curation.viz.notebook import budget_from_fraction
+    from curation.viz.scene3d import free_port
+
+    root, version, _ = dataset
+    pool = load_pool(root, version)
+    fraction = 0.5
+    n0 = budget_from_fraction(len(pool), fraction)
+    before, after = _library_allocation(pool, n0, 0.0), _library_allocation(pool, n0, 1.0)
+    assert before != after, "test pool too small: γ = 0 and γ = 1 give the same allocation"
+
+    port = free_port()
+    cmd = [sys.executable, "-m", "marimo", "run", str(ROOT / "notebooks" / "ego_diversity.py"), "--host", "127.0.0.1",
+           "--port", str(port), "--headless", "--no-token", "--no-sandbox", "--", "--dataroot", root,
+           "--version", version, "--gamma", "0", "--fraction", str(fraction)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        url = f"http://127.0.0.1:{port}"
+        _wait_http(url, proc)
+        page = browser_context.new_page()
+        page.goto(url)
+        page.wait_for_selector("table.activead-allocation tbody tr", timeout=90_000)
+        assert _read_allocation(page) == before
+        page.screenshot(path=str(ARTIFACTS / "ego_diversity_gamma0.png"), full_page=True)
+
+        gamma = page.get_by_role("slider").first  # the γ slider is the first on the page
+        gamma.focus()
+        gamma.press("End")  # γ = 1
+        deadline = time.monotonic() + 60
+        shown = None
+        while time.monotonic() < deadline:
+            shown = _read_allocation(page)
+            if shown == after:
+                break
+            time.sleep(0.5)
+        page.screenshot(path=str(ARTIFACTS / "ego_diversity_gamma1.png"), full_page=True)
+        assert shown == after, f"page shows {shown}, the library says {after} for γ = 1"
+        assert re.search(r"γ = 1\b", page.content()), "γ = 1 not shown in the page"
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
