@@ -1,0 +1,131 @@
+"""Per clip: add the parked cars it passes, cast its LiDAR sweeps, write them as ``.pcd.bin``.
+
+Runs in worker processes (numpy only). Output: :class:`RenderedClip`, the clip's agents with the
+number of LiDAR returns on every annotated box.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from curation.sim.conditions import CONDITIONS
+from curation.sim.lidar import LidarSpec, sensor_origin, sweep
+from curation.sim.town import PARKED_SIZES, Town
+from curation.sim.traffic import CLASSES, RADIUS_M, SimClip
+
+PARKED_CLASS = 0
+CLASS_INTENSITY = np.array([60.0, 70.0, 70.0, 40.0, 25.0])
+BUILDING_INTENSITY = 35.0
+EGO_BACK_M = 0.5  # the ego origin sits this far behind the ego box centre (VAD's ego box offset)
+
+
+def lidar_spec(condition: str, azimuths: int = 180) -> LidarSpec:
+    c = CONDITIONS[condition]
+    return LidarSpec(azimuths=azimuths, range_m=c.lidar_range, range_noise_m=c.range_noise,
+                     dropout=c.dropout, spurious=c.spurious)
+
+
+@dataclass
+class RenderedClip:
+    """A clip's annotated agents, the simulated ones then the parked ones.
+
+    agent_cls (A,), agent_size (A, 3) w, l, h, agent_parked (A,) bool; obs_frame, obs_agent (M,),
+    obs (M, 4) x, y, yaw, speed; obs_pts (M,) LiDAR returns on that box; points (40,) returns per
+    sweep; lidar_files (40,) paths relative to the dataroot.
+    """
+
+    sim: SimClip
+    agent_cls: np.ndarray
+    agent_size: np.ndarray
+    agent_parked: np.ndarray
+    obs_frame: np.ndarray
+    obs_agent: np.ndarray
+    obs: np.ndarray
+    obs_pts: np.ndarray
+    points: np.ndarray
+    lidar_files: list
+
+
+def ego_origin(clip: SimClip) -> tuple[np.ndarray, np.ndarray]:
+    """Ego pose origin (F, 2) and yaw (F,): EGO_BACK_M behind the ego box centre."""
+    yaw = clip.ego[:, 2]
+    xy = clip.ego[:, :2] - EGO_BACK_M * np.column_stack([np.cos(yaw), np.sin(yaw)])
+    return xy, yaw
+
+
+def add_parked(clip: SimClip, town: Town):
+    """Agents and observations with the parked cars within RADIUS_M of the ego appended."""
+    p = town.parked
+    if len(p) == 0:
+        return (clip.agent_cls, clip.agent_size, np.zeros(len(clip.agent_cls), bool), clip.obs_frame,
+                clip.obs_agent, clip.obs)
+    d = np.hypot(p[None, :, 0] - clip.ego[:, None, 0], p[None, :, 1] - clip.ego[:, None, 1])  # (F, P)
+    near = d <= RADIUS_M
+    used = np.flatnonzero(near.any(axis=0))
+    a0 = len(clip.agent_cls)
+    size = np.array([PARKED_SIZES[int(k)] for k in p[used, 3]]).reshape(-1, 3)
+    f, j = np.nonzero(near[:, used])
+    obs = np.column_stack([p[used[j], 0], p[used[j], 1], p[used[j], 2], np.zeros(len(j))])
+    frame = np.concatenate([clip.obs_frame, f])
+    agent = np.concatenate([clip.obs_agent, a0 + j])
+    allobs = np.concatenate([clip.obs, obs])
+    o = np.lexsort((agent, frame))
+    return (np.concatenate([clip.agent_cls, np.full(len(used), PARKED_CLASS)]),
+            np.concatenate([clip.agent_size, size]),
+            np.r_[np.zeros(a0, bool), np.ones(len(used), bool)], frame[o], agent[o], allobs[o])
+
+
+def render_clip(clip: SimClip, town: Town, dataroot: str, name: str, timestamps_us: np.ndarray,
+                seed: int, azimuths: int = 180) -> RenderedClip:
+    """Cast and write the clip's key-frame sweeps; count the returns on each annotated box."""
+    cls, size, parked, frame, agent, obs = add_parked(clip, town)
+    spec = lidar_spec(clip.condition, azimuths)
+    rng = np.random.default_rng([seed, clip.run, clip.start_step, len(clip.ego_key), 11])
+    heights = size[:, 2]
+    xy, yaw = ego_origin(clip)
+    b = town.buildings
+    bounds = np.searchsorted(frame, np.arange(clip.ego.shape[0] + 1))
+    obs_pts = np.zeros(len(frame), dtype=np.int64)
+    n_points = np.zeros(clip.ego.shape[0], dtype=np.int64)
+    files = []
+    folder = os.path.join(dataroot, "samples", "LIDAR_TOP")
+    os.makedirs(folder, exist_ok=True)
+    for k in range(clip.ego.shape[0]):
+        rows = slice(bounds[k], bounds[k + 1])
+        a = agent[rows]
+        o = obs[rows]
+        agent_boxes = np.column_stack([o[:, 0], o[:, 1], heights[a] / 2, size[a, 1], size[a, 0], heights[a], o[:, 2]])
+        origin = sensor_origin(xy[k], float(yaw[k]))
+        near_b = np.hypot(b[:, 0] - origin[0], b[:, 1] - origin[1]) <= spec.range_m + 0.5 * np.hypot(b[:, 2], b[:, 3])
+        bb = b[near_b]
+        bld = np.column_stack([bb[:, 0], bb[:, 1], bb[:, 4] / 2, bb[:, 2], bb[:, 3], bb[:, 4], np.zeros(len(bb))])
+        boxes = np.concatenate([agent_boxes, bld])
+        inten = np.concatenate([CLASS_INTENSITY[cls[a]], np.full(len(bb), BUILDING_INTENSITY)])
+        pts, counts = sweep(origin, float(yaw[k]), boxes, inten, spec, rng)
+        obs_pts[rows] = counts[:len(a)]
+        n_points[k] = len(pts)
+        rel = f"samples/LIDAR_TOP/{name}__LIDAR_TOP__{int(timestamps_us[k])}.pcd.bin"
+        _atomic_bytes(os.path.join(dataroot, rel), pts.tobytes())
+        files.append(rel)
+    return RenderedClip(clip, cls, size, parked, frame, agent, obs, obs_pts, n_points, files)
+
+
+def _atomic_bytes(path: str, data: bytes) -> None:
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)
+
+
+def category_of(cls_index: int) -> str:
+    return CLASSES[int(cls_index)][0]
+
+
+def heading_change(yaw: np.ndarray) -> float:
+    """Total signed heading change along a clip, rad (counter-clockwise positive)."""
+    d = np.diff(np.unwrap(yaw))
+    return float(d.sum()) if len(d) else 0.0
+

@@ -1,0 +1,190 @@
+"""The simulated pool end to end: a small real SUMO build, read by our reader and by the devkit."""
+
+import hashlib
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from curation.pool import load_nuscenes, rules
+from curation.sim import build_pool
+from curation.sim.build import SIM_RECORD
+from curation.sim.lidar import SENSOR_Q, SENSOR_T
+
+pytestmark = pytest.mark.integration
+VERSION = "v1.0-sim"
+CLIPS = 4
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("simpool"))
+    summary = build_pool(out, clips=CLIPS, seed=3, workers=2, progress=False)
+    return out, summary
+
+
+def _digests(root):
+    out = {}
+    for d, _, files in os.walk(root):
+        for f in files:
+            p = os.path.join(d, f)
+            with open(p, "rb") as fh:
+                out[os.path.relpath(p, root)] = hashlib.sha256(fh.read()).hexdigest()
+    return out
+
+
+def _table(out, name):
+    with open(os.path.join(out, VERSION, f"{name}.json")) as f:
+        return json.load(f)
+
+
+def test_layout_and_summary(built):
+    out, s = built
+    assert s["clips"] == CLIPS and sum(s["splits"].values()) == CLIPS
+    for t in ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose",
+              "log", "scene", "sample", "sample_data", "sample_annotation", "map"):
+        assert os.path.exists(os.path.join(out, VERSION, f"{t}.json")), t
+    scenes = _table(out, "scene")
+    assert all(len(sc["name"]) == 10 and sc["name"].startswith("scene-") for sc in scenes)
+    with open(os.path.join(out, VERSION, "splits.json")) as f:
+        splits = json.load(f)
+    assert sorted(sum(splits.values(), [])) == sorted(sc["name"] for sc in scenes)
+    with open(os.path.join(out, VERSION, "lanes.json")) as f:
+        lanes = json.load(f)
+    assert lanes["format"] == "activead.lanes/v1"
+    logs = _table(out, "log")
+    covered = {t for m in _table(out, "map") for t in m["log_tokens"]}
+    assert {lg["token"] for lg in logs} <= covered
+    for loc in {lg["location"] for lg in logs}:
+        assert len(lanes["locations"][loc]["lanes"]) > 100
+    assert s["bytes"] > 0 and s["annotations"] > 0
+    r = s["rejected_windows"]
+    assert r["valid"] >= CLIPS and r["windows"] >= r["valid"]
+
+
+def test_devkit_opens_the_pool(built):
+    out, _ = built
+    nus = pytest.importorskip("nuscenes.nuscenes")
+    can_api = pytest.importorskip("nuscenes.can_bus.can_bus_api")
+    from nuscenes.utils.data_classes import LidarPointCloud
+
+    nusc = nus.NuScenes(version=VERSION, dataroot=out, verbose=False)
+    assert len(nusc.scene) == CLIPS
+    sample = nusc.get("sample", nusc.scene[0]["first_sample_token"])
+    sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+    pc = LidarPointCloud.from_file(os.path.join(out, sd["filename"]))
+    assert pc.points.shape[0] == 4 and pc.points.shape[1] > 1000
+    ann = nusc.get("sample_annotation", sample["anns"][0])
+    assert nusc.get("instance", ann["instance_token"])["nbr_annotations"] >= 1
+    can = can_api.NuScenesCanBus(dataroot=out)
+    for sc in nusc.scene:
+        msgs = can.get_messages(sc["name"], "pose")
+        assert len(msgs) == 39 * 25 + 1
+        assert set(msgs[0]) >= {"utime", "pos", "orientation", "vel", "accel", "rotation_rate"}
+
+
+def test_reader_agrees_with_the_simulators_record(built):
+    out, _ = built
+    pool = load_nuscenes(out, VERSION)
+    with open(os.path.join(out, VERSION, SIM_RECORD)) as f:
+        rec = json.load(f)
+    assert len(pool) == CLIPS
+    for cid, clip in pool.clips.iterrows():
+        r = rec[clip["scene_name"]]
+        assert clip["split"] == r["split"]
+        assert clip["subset"] == r["condition"]  # from the description, by the keyword rule
+        assert clip["n_frames"] == 40
+        fr = pool.frames.iloc[pool.clip_slices[cid]]
+        np.testing.assert_allclose(fr["speed"], r["speed"], atol=1e-3)  # CAN bus vel at the key frames
+        np.testing.assert_allclose(fr[["x", "y"]].to_numpy(), r["xy"], atol=1e-3)
+        np.testing.assert_allclose(np.unwrap(fr["yaw"].to_numpy()) - np.unwrap(r["yaw"]), 0.0, atol=1e-4)
+        np.testing.assert_array_equal(np.diff(fr["timestamp_us"].to_numpy()), 500_000)
+        # commands from the simulator's own trajectory
+        xy, yaw = np.array(r["xy"]), np.array(r["yaw"])
+        fut, _ = rules.future_indices(np.zeros(40, np.int64), np.full(40, 40))
+        cmd = rules.command_from_future(rules.to_ego_frame(xy[fut], xy, yaw))
+        assert [clip["n_right"], clip["n_left"], clip["n_straight"]] == np.bincount(cmd, minlength=3).tolist()
+        # the rejected-window rules hold for every kept clip: moving, no jump
+        assert max(r["speed"]) > 0.5
+        assert np.linalg.norm(np.diff(xy, axis=0), axis=1).max() < 25.0
+
+
+def test_splits_come_from_separate_runs(built):
+    out, _ = built
+    with open(os.path.join(out, VERSION, SIM_RECORD)) as f:
+        rec = json.load(f)
+    runs = {}
+    for r in rec.values():
+        runs.setdefault(r["run"], set()).add(r["split"])
+    assert all(len(s) == 1 for s in runs.values())
+    # one ego car never gives overlapping windows
+    seen = {}
+    for r in rec.values():
+        key = (r["run"], r["ego"])
+        for s0 in seen.get(key, []):
+            assert abs(s0 - r["start_step"]) >= 40
+        seen.setdefault(key, []).append(r["start_step"])
+
+
+def _quat_rot(q):
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def test_lidar_points_fall_in_the_annotated_boxes(built):
+    """num_lidar_pts of each box agrees with the sweep's points inside it (frames are right)."""
+    out, _ = built
+    samples = {s["token"]: s for s in _table(out, "sample")}
+    sd = {d["sample_token"]: d for d in _table(out, "sample_data")}
+    poses = {p["token"]: p for p in _table(out, "ego_pose")}
+    cal = _table(out, "calibrated_sensor")[0]
+    np.testing.assert_allclose(cal["translation"], SENSOR_T)
+    np.testing.assert_allclose(cal["rotation"], SENSOR_Q)
+    anns = _table(out, "sample_annotation")
+    by_sample = {}
+    for a in anns:
+        by_sample.setdefault(a["sample_token"], []).append(a)
+    checked = seen_close = 0
+    for tok in list(samples)[::7]:
+        d = sd[tok]
+        pts = np.fromfile(os.path.join(out, d["filename"]), dtype=np.float32).reshape(-1, 5)
+        pose = poses[d["ego_pose_token"]]
+        glob = (pts[:, :3] @ _quat_rot(cal["rotation"]).T + cal["translation"]) @ _quat_rot(pose["rotation"]).T \
+            + pose["translation"]
+        for a in by_sample.get(tok, []):
+            w, ln, h = a["size"]
+            yaw = rules.yaw_from_quaternion(np.array(a["rotation"]))
+            dxy = glob[:, :2] - a["translation"][:2]
+            lx = math.cos(yaw) * dxy[:, 0] + math.sin(yaw) * dxy[:, 1]
+            ly = -math.sin(yaw) * dxy[:, 0] + math.cos(yaw) * dxy[:, 1]
+            inside = ((np.abs(lx) <= ln / 2 + 0.15) & (np.abs(ly) <= w / 2 + 0.15)
+                      & (glob[:, 2] >= -0.15) & (glob[:, 2] <= h + 0.15)).sum()
+            # dropout and noise move a few points; spurious rain returns can land in a box
+            assert inside >= 0.8 * a["num_lidar_pts"] - 2, (a["token"], inside, a["num_lidar_pts"])
+            dist = np.hypot(*(np.array(a["translation"][:2]) - pose["translation"][:2]))
+            if dist < 15.0 and a["num_lidar_pts"] > 0:
+                seen_close += 1
+            checked += 1
+    assert checked > 50 and seen_close > 5
+
+
+def test_same_seed_gives_identical_bytes(built, tmp_path):
+    out, _ = built
+    again = str(tmp_path / "again")
+    build_pool(again, clips=CLIPS, seed=3, workers=1, progress=False)  # other worker count, same bytes
+    a, b = _digests(out), _digests(again)
+    assert a.keys() == b.keys()
+    assert a == b
+
+
+def test_bad_arguments_are_domain_errors(tmp_path, built):
+    from curation.errors import ActiveADError
+
+    with pytest.raises(ActiveADError, match="clips"):
+        build_pool(str(tmp_path / "x"), clips=0, progress=False)
+    with pytest.raises(ActiveADError, match="already exists"):
+        build_pool(built[0], clips=1, progress=False)
