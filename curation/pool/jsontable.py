@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import json
+import mmap
 import os
 import re
 from collections.abc import Callable
@@ -50,27 +51,56 @@ def read_small(path: str, required: tuple[str, ...]) -> list[dict]:
     return records
 
 
+_WS = b" \t\r\n"
+
+
 def _chunks(path: str, chunk_bytes: int):
-    """Yield byte runs of the array's body that each end at a record's closing brace."""
+    """Yield zero-copy memoryviews of the array's body (a memory-mapped file), each ending at a
+    record's closing brace and holding about ``chunk_bytes``."""
+    size = os.path.getsize(path)
     with open(path, "rb") as f:
-        buf = f.read(chunk_bytes).lstrip()
-        if not buf.startswith(b"["):
+        if size == 0:
+            raise PoolError("expected a JSON array of records, the file is empty", path=path)
+        mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+    try:
+        view = memoryview(mm)
+        start = 0
+        while start < size and mm[start] in _WS:
+            start += 1
+        if start >= size or mm[start] != ord("["):
             raise PoolError("expected a JSON array of records", path=path)
-        buf = buf[1:]
-        while True:
-            data = f.read(chunk_bytes)
-            if data:
-                buf += data
-            cut = buf.rfind(b"}")
-            if cut >= 0 and (data or buf[cut + 1:].strip() in (b"]", b"")):
-                yield buf[: cut + 1]
-                buf = buf[cut + 1:]
-            if not data:
-                break
-        tail = buf.strip()
-        if tail != b"]":
-            raise PoolError(f"malformed JSON: the array does not end with ']' "
-                            f"(ends with {tail[-40:]!r})", path=path)
+        start += 1
+        end = size
+        while end > start and mm[end - 1] in _WS:
+            end -= 1
+        if end <= start or mm[end - 1] != ord("]"):
+            tail = bytes(mm[max(start, end - 40):end])
+            raise PoolError(f"malformed JSON: the array does not end with ']' (ends with {tail!r})", path=path)
+        end -= 1
+        last = mm.rfind(b"}", start, end)
+        if last >= 0 and bytes(mm[last + 1:end]).strip(_WS):
+            tail = bytes(mm[max(start, end - 40):end + 1])
+            raise PoolError(f"malformed JSON: the array does not end with ']' (ends with {tail!r})", path=path)
+        pos = start
+        while last >= 0 and pos <= last:
+            cut = last if pos + chunk_bytes >= last else mm.rfind(b"}", pos, pos + chunk_bytes)
+            if cut < 0:
+                cut = mm.find(b"}", pos + chunk_bytes, last + 1)
+            yield view[pos:cut + 1]
+            pos = cut + 1
+        view.release()
+    finally:
+        try:
+            mm.close()
+        except BufferError:  # a caller still holds a view; the map closes when it is collected
+            pass
+
+
+def _lstrip_view(v: memoryview) -> memoryview:
+    i, n = 0, len(v)
+    while i < n and v[i] in b" \t\r\n,":
+        i += 1
+    return v[i:]
 
 
 class Prefilter:
@@ -88,43 +118,65 @@ class Prefilter:
         self.token_key = None
         if tokens is not None:
             key, values = tokens
+            import pandas as pd
             vals = np.unique(np.asarray([str(v) for v in values], dtype="S32"))
             self.token_key, self.token_values = key, vals
+            head = np.frombuffer(vals.tobytes(), dtype=np.uint8).reshape(-1, 32)[:, :16] if len(vals) else \
+                np.zeros((0, 16), np.uint8)
+            self._index = pd.Index(np.unique(_token_keys(head)))
 
-    def __call__(self, body: bytes) -> bytes:
-        """Keep the matching records of an array body (records end at their closing brace)."""
+    def __call__(self, body) -> bytes:
+        """Keep the matching records of an array body (bytes or memoryview; records end at their
+        closing brace); returns bytes. The flag stage runs first and the token stage only on the
+        records it kept."""
         arr = np.frombuffer(body, dtype=np.uint8)
-        ends = np.flatnonzero(arr == ord("}"))
-        if not len(ends):
-            return body
-        starts = np.concatenate([[0], ends[:-1] + 1])
-        keep = np.ones(len(starts), dtype=bool)
-        if self.flag is not None:
-            key, lit = self.flag
-            pos = np.concatenate([_find(arr, pat) for pat in _variants(body, key, lit)])
-            hit = np.zeros(len(starts), dtype=bool)
-            hit[np.searchsorted(ends, pos)] = True
-            keep &= hit
-        if self.token_key is not None:
-            pos = np.sort(np.concatenate([_find(arr, pat) + len(pat)
-                                          for pat in _variants(body, self.token_key, b'"')]))
-            rec = np.searchsorted(ends, pos)
-            if len(pos) != len(starts) or (rec != np.arange(len(starts))).any() or \
-                    (pos + 32 >= len(arr)).any() or (arr[np.minimum(pos + 32, len(arr) - 1)] != ord('"')).any():
-                return body  # not one 32-character token per record: let Arrow read everything
-            toks = arr[pos[:, None] + np.arange(32)[None, :]].copy().view("S32").ravel()
-            keep &= np.isin(toks, self.token_values)
-        if keep.all():
-            return body
-        mask = np.repeat(keep, ends - starts + 1)
-        return arr[: len(mask)][mask].tobytes()
+        for stage in (self._flag_stage, self._token_stage):
+            if not len(arr):
+                break
+            ends = np.flatnonzero(arr == ord("}"))
+            if not len(ends):
+                break
+            starts = np.concatenate([[0], ends[:-1] + 1])
+            keep = stage(arr, starts, ends)
+            if keep is None or keep.all():
+                continue
+            arr = arr[: ends[-1] + 1][np.repeat(keep, ends - starts + 1)]
+        return arr.tobytes()
+
+    def _flag_stage(self, arr, starts, ends):
+        if self.flag is None:
+            return None
+        key, lit = self.flag
+        pos = np.concatenate([_find(arr, pat) for pat in _variants(arr, key, lit)])
+        hit = np.zeros(len(starts), dtype=bool)
+        hit[np.searchsorted(ends, pos)] = True
+        return hit
+
+    def _token_stage(self, arr, starts, ends):
+        if self.token_key is None:
+            return None
+        pos = np.sort(np.concatenate([_find(arr, pat) + len(pat) for pat in _variants(arr, self.token_key, b'"')]))
+        rec = np.searchsorted(ends, pos)
+        if len(pos) != len(starts) or (rec != np.arange(len(starts))).any() or \
+                (pos + 32 >= len(arr)).any() or (arr[np.minimum(pos + 32, len(arr) - 1)] != ord('"')).any():
+            return None  # not one 32-character token per record: let Arrow read everything
+        # a 64-bit key of each token's first 16 characters: a superset test (Arrow's exact
+        # filter runs after), with a hash table instead of a sort
+        keys = _token_keys(arr[pos[:, None] + np.arange(16)[None, :]])
+        return self._index.get_indexer(keys) >= 0
 
 
-def _variants(body: bytes, key: str, lit: bytes) -> list[bytes]:
+def _token_keys(chars: np.ndarray) -> np.ndarray:
+    """(N, 16) uint8 characters -> (N,) uint64 (two 8-byte words mixed)."""
+    w = np.ascontiguousarray(chars).view(np.uint64).reshape(-1, 2)
+    return w[:, 0] ^ (w[:, 1] * np.uint64(0x9E3779B97F4A7C15))
+
+
+def _variants(body, key: str, lit: bytes) -> list[bytes]:
     """The spellings of ``"key": lit`` (with and without a space) seen in the first records of
     ``body``; both when neither is seen there."""
     pats = [f'"{key}": '.encode() + lit, f'"{key}":'.encode() + lit]
-    head = body[: 1 << 16]
+    head = bytes(body[: 1 << 16]) if not isinstance(body, np.ndarray) else body[: 1 << 16].tobytes()
     seen = [p for p in pats if head.find(p) >= 0]
     return seen if len(seen) == 1 else pats
 
@@ -160,18 +212,19 @@ def read_columns(path: str, schema: pa.Schema, keep: Callable[[pa.Table], pa.Arr
     parts: list[pa.Table] = []
     try:
         for raw in _chunks(path, chunk_bytes):
-            body = raw.lstrip(b" \t\r\n,")
-            if not body:
+            body = _lstrip_view(raw)
+            if not len(body):
                 continue
-            small = prefilter(body) if prefilter is not None else body
+            small = prefilter(body) if prefilter is not None else bytes(body)
             if not small.strip(b" \t\r\n,"):
                 continue
             try:
                 t = paj.read_json(io.BytesIO(_ndjson(small)), read_options=ropts, parse_options=opts)
             except pa.ArrowInvalid:
-                if small is body:
+                if prefilter is None:
                     raise
-                t = paj.read_json(io.BytesIO(_ndjson(body)), read_options=ropts, parse_options=opts)
+                t = paj.read_json(io.BytesIO(_ndjson(bytes(body))), read_options=ropts, parse_options=opts)
+            del body, raw
             for name in schema.names:
                 col = t.column(name)
                 if col.null_count:

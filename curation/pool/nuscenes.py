@@ -103,7 +103,8 @@ def load_nuscenes(dataroot: str, version: str, splits_file: str | None = None,
                       keep=lambda t: pc.and_(t.column("is_key_frame"),
                                              pc.is_in(t.column("calibrated_sensor_token"),
                                                       value_set=lidar_cal_arr)),
-                      prefilter=Prefilter(flag=("is_key_frame", b"true")))
+                      prefilter=Prefilter(flag=("is_key_frame", b"true"),
+                                          tokens=("calibrated_sensor_token", lidar_cal)))
     sd_tok = sd.column("token").to_numpy(zero_copy_only=False)
     sd_sample = sd.column("sample_token").to_numpy(zero_copy_only=False)
     _dangling(path("sample_data"), sd_tok, "sample_token", sd_sample, samples["token"])
