@@ -129,7 +129,7 @@ class ActiveLearningLoop:
 
     def __init__(self, pool: Pool, planner, config: LoopConfig, out_dir: str, cache_dir: str | None = None,
                  sensor_inputs: Callable | None = None, progress: bool = True,
-                 on_round: Callable[[RoundResult], None] | None = None, engine=None):
+                 on_round: Callable[[RoundResult], None] | None = None, engine=None, fit_last: bool = True):
         self.full = pool.with_tau_c(config.tau_c)
         self.train = self.full.split(config.train_split)
         self.val = self.full.split(config.eval_split)
@@ -139,6 +139,7 @@ class ActiveLearningLoop:
         self.progress = progress
         self.on_round = on_round
         self.engine = engine
+        self.fit_last = fit_last
         self.spec = STRATEGIES[config.strategy]
         self.budgets = budgets(len(self.train), config.schedule)
         self.oracle = Oracle(self.full, free_splits=(config.eval_split,))
@@ -149,7 +150,7 @@ class ActiveLearningLoop:
 
     def _run_identity(self) -> dict:
         return {"schema": STATE_SCHEMA, "config": self.config.to_dict(), "pool": self.full.source.to_dict(),
-                "fingerprint": self.full.fingerprint, "budgets": self.budgets}
+                "fingerprint": self.full.fingerprint, "budgets": self.budgets, "fit_last": self.fit_last}
 
     def _prepare(self, resume: bool) -> int:
         """Create or check RUN_DIR; return the first round still to run."""
@@ -161,7 +162,7 @@ class ActiveLearningLoop:
             if not resume:
                 raise ActiveADError(f"{self.out_dir} already holds a run; pass --resume to continue it "
                                     f"or choose another --out")
-            for k in ("config", "fingerprint", "budgets"):
+            for k in ("config", "fingerprint", "budgets", "fit_last"):
                 if have.get(k) != ident[k]:
                     raise ActiveADError(f"{path}: field '{k}' differs from this run's "
                                         f"({have.get(k)!r} != {ident[k]!r}); resume with the same settings")
@@ -210,7 +211,11 @@ class ActiveLearningLoop:
             if len(labeled) != self.budgets[k] or len(set(labeled)) != len(labeled):
                 raise ActiveADError(f"round {k}: {len(labeled)} labeled clips, expected {self.budgets[k]} distinct")
             self.oracle.reveal(labeled)
-            fitted, metrics, unl_out = self._train_eval(k, labeled, need_outputs=k + 1 < len(self.budgets))
+            last = k + 1 == len(self.budgets)
+            if last and not self.fit_last:  # curation: the final labeled set needs no training
+                fitted, metrics, unl_out = None, {}, None
+            else:
+                fitted, metrics, unl_out = self._train_eval(k, labeled, need_outputs=not last)
             next_ids, scores, sel_params = [], None, {}
             if k + 1 < len(self.budgets):
                 sel = self._query(k, labeled, self.budgets[k + 1] - self.budgets[k], unl_out)
@@ -315,7 +320,8 @@ class ActiveLearningLoop:
         if os.path.exists(tmp):
             shutil.rmtree(tmp)
         os.makedirs(tmp)
-        fitted.save(os.path.join(tmp, "planner.ckpt"))
+        if fitted is not None:
+            fitted.save(os.path.join(tmp, "planner.ckpt"))
         if res.scores is not None:
             res.scores.to_parquet(os.path.join(tmp, "scores.parquet"))
         state = {
@@ -340,3 +346,61 @@ class ActiveLearningLoop:
 def run_loop(pool: Pool, planner, config: LoopConfig, out_dir: str, resume: bool = False, **kw) -> list[RoundResult]:
     """Run (or resume) a loop; see :class:`ActiveLearningLoop`."""
     return ActiveLearningLoop(pool, planner, config, out_dir, **kw).run(resume=resume)
+
+
+# ---------------------------------------------------------------------------- curation
+def curate(pool: Pool, planner, config: LoopConfig, run_dir: str, manifest_path: str, resume: bool = False,
+           **kw) -> tuple[list[RoundResult], dict]:
+    """The data lead's job: the whole schedule, ending in the manifest of every clip to label.
+
+    The last budget is selected but not trained on. Returns (rounds, summary) where the summary
+    has the subset and category mix of the chosen clips against the pool and, per round, the
+    criteria of the picks against the candidates.
+    """
+    from curation.manifest import manifest_from_selection, write_manifest
+    from curation.select import Selection
+    loop = ActiveLearningLoop(pool, planner, config, run_dir, fit_last=False, **kw)
+    rounds = loop.run(resume=resume)
+    chosen = rounds[-1].labeled
+    parts = [r.scores.loc[[c for c in r.next_ids if c in r.scores.index]] for r in rounds if r.scores is not None]
+    scores = pd.concat(parts) if parts else None
+    if scores is not None:
+        scores = scores.reindex(chosen)
+    sel = Selection(ids=chosen, strategy=f"loop:{config.strategy}", params=config.to_dict())
+    manifest = manifest_from_selection(loop.train, sel, labeled=(), round=len(rounds) - 1, budget=len(chosen))
+    if scores is not None:  # the criteria of the clips picked by them (the initial set has none)
+        from curation.manifest import SCORE_KEYS
+        for rec in manifest.selected:
+            row = scores.loc[rec["id"]]
+            if pd.notna(row["score"]):
+                rec["scores"] = {k: (int(row[k]) if k == "rank" else float(row[k])) for k in SCORE_KEYS}
+    write_manifest(manifest_path, manifest)
+    return rounds, summarise(loop.train, rounds)
+
+
+def summarise(train: Pool, rounds: list[RoundResult]) -> dict:
+    """What was chosen and why: mixes against the pool, and the criteria of each round's picks."""
+    chosen = rounds[-1].labeled
+    c = train.clips
+
+    def mix(col):
+        pool_share = c[col].value_counts(normalize=True)
+        pick_share = c.loc[chosen, col].value_counts(normalize=True)
+        keys = sorted(set(pool_share.index) | set(pick_share.index))
+        return {k: {"pool": round(float(pool_share.get(k, 0.0)), 4), "chosen": round(float(pick_share.get(k, 0.0)), 4),
+                    "count": int((c.loc[chosen, col] == k).sum())} for k in keys}
+
+    per_round = []
+    for r in rounds:
+        entry = {"round": r.round, "labeled": len(r.labeled), "picked_next": len(r.next_ids)}
+        if r.metrics:
+            entry["val_L2_avg"] = r.metrics["L2"]["avg"]
+            entry["val_collision_avg"] = r.metrics["collision"]["avg"]
+        if r.scores is not None and r.next_ids:
+            s = r.scores
+            picked = s.loc[[i for i in r.next_ids if i in s.index]]
+            entry["criteria"] = {k: {"picked_mean": float(picked[k].mean()), "candidates_mean": float(s[k].mean())}
+                                 for k in ("DE", "SC", "AU", "score") if k in s.columns}
+        per_round.append(entry)
+    return {"chosen": len(chosen), "pool": len(c), "subset": mix("subset"), "category": mix("category"),
+            "rounds": per_round}

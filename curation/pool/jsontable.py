@@ -87,6 +87,10 @@ def _chunks(path: str, chunk_bytes: int):
             if cut < 0:
                 cut = mm.find(b"}", pos + chunk_bytes, last + 1)
             yield view[pos:cut + 1]
+            if hasattr(mm, "madvise"):  # drop the pages read so far from this process's RSS
+                done = ((cut + 1) // mmap.PAGESIZE) * mmap.PAGESIZE
+                if done:
+                    mm.madvise(mmap.MADV_DONTNEED, 0, done)
             pos = cut + 1
         view.release()
     finally:

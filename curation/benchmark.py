@@ -1,0 +1,272 @@
+"""The benchmark that rebuilds the paper's tables on a pool: every strategy × budget × seed, the
+planner on 100 % of the train split, the γ sweep of Table 4, per-condition/category results
+(Table 5) and the overlap of the criteria's selections (Fig. 5).
+
+``results.parquet`` has one row per (strategy, budget, seed, metric) with columns
+``strategy, budget, seed, metric, value``; budget is a fraction of the train split. Runs resume:
+each loop checkpoints its rounds, rounds shared between strategies are trained once, and rows
+already in an earlier ``results.parquet`` are not recomputed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from curation.loop import STRATEGIES, LoopConfig, budgets, fit_seed, run_loop
+from curation.oracle import Oracle
+from curation.pool import Pool
+from curation.pool.writer import atomic_write_bytes
+
+TABLE2 = ("random", "coreset", "vaal", "activeft", "ego-diversity", "activead")
+TABLE3 = ("ego-diversity", "ed+de", "ed+de+sc", "ra+de+sc+au", "activead")
+GAMMAS = (0.0, 0.5, 0.8, 1.0)
+METRICS = ("L2_1s", "L2_2s", "L2_3s", "L2_avg", "col_1s", "col_2s", "col_3s", "col_avg", "colrot_avg")
+
+
+@dataclass(frozen=True)
+class Preset:
+    budgets: tuple[float, ...]
+    seeds: tuple[int, ...]
+    planner: str = "lidar-bev"
+    planner_params: dict = field(default_factory=dict)
+    max_train: int | None = None   # subsample the train split (clips, seeded) for a quick run
+    max_val: int | None = None
+    strategies: tuple[str, ...] = tuple(STRATEGIES)
+    gammas: tuple[float, ...] = GAMMAS
+
+
+PRESETS = {
+    "quick": Preset(budgets=(0.1, 0.2, 0.3), seeds=(0,), planner_params={"epochs": 2}, max_train=120, max_val=30),
+    "full": Preset(budgets=(0.1, 0.2, 0.3, 0.4, 0.5), seeds=(0, 1, 2), planner_params={"epochs": 20}),
+}
+
+
+def metric_rows(metrics: dict, strategy: str, budget: float, seed: int) -> list[dict]:
+    """Flatten an evaluate() dict into results rows (L2 in m, collision in %)."""
+    rows = []
+
+    def put(name, v):
+        rows.append({"strategy": strategy, "budget": float(budget), "seed": int(seed), "metric": name,
+                     "value": float("nan") if v is None else float(v)})
+
+    def block(m, suffix=""):
+        for h in ("1s", "2s", "3s", "avg"):
+            put(f"L2_{h}{suffix}", m["L2"][h])
+            put(f"col_{h}{suffix}", m["collision"][h])
+        if "collision_rotated" in m:
+            put(f"colrot_avg{suffix}", m["collision_rotated"]["avg"])
+        put(f"frames{suffix}", m.get("frames"))
+
+    block(metrics)
+    for group in ("by_condition", "by_category"):
+        for k, m in (metrics.get(group) or {}).items():
+            if m and m.get("L2"):
+                block(m, f"@{k}")
+    return rows
+
+
+def sample_pool(pool: Pool, max_train: int | None, max_val: int | None, seed: int = 0) -> Pool:
+    """A seeded subsample of the train and val splits (the quick preset)."""
+    keep = []
+    rng = np.random.default_rng(seed)
+    for split, cap in (("train", max_train), ("val", max_val)):
+        ids = list(pool.clips.index[pool.clips.split == split])
+        if cap is not None and len(ids) > cap:
+            ids = sorted(rng.choice(ids, size=cap, replace=False).tolist(), key=ids.index)
+        keep += ids
+    return pool.subset(keep)
+
+
+class Benchmark:
+    def __init__(self, pool: Pool, out_dir: str, preset: Preset, planner_factory, sensor_inputs=None,
+                 progress: bool = True, log=print):
+        self.pool = sample_pool(pool, preset.max_train, preset.max_val)
+        self.out, self.preset, self.make_planner = os.path.abspath(out_dir), preset, planner_factory
+        self.sensor_inputs, self.progress, self.log = sensor_inputs, progress, log
+        self.cache = os.path.join(self.out, "cache")
+        self.results_path = os.path.join(self.out, "results.parquet")
+        self.extra_path = os.path.join(self.out, "extra.json")
+        os.makedirs(self.out, exist_ok=True)
+        self.rows = pd.read_parquet(self.results_path) if os.path.exists(self.results_path) else \
+            pd.DataFrame(columns=["strategy", "budget", "seed", "metric", "value"])
+        self.extra = json.load(open(self.extra_path)) if os.path.exists(self.extra_path) else {}
+
+    def _have(self, strategy, seed, budget=None) -> bool:
+        r = self.rows
+        m = (r.strategy == strategy) & (r.seed == seed)
+        if budget is not None:
+            m &= np.isclose(r.budget.astype(float), budget)
+        return bool(m.any())
+
+    def _add(self, rows: list[dict]) -> None:
+        self.rows = pd.concat([self.rows, pd.DataFrame(rows)], ignore_index=True)
+        self._save()
+
+    def _save(self) -> None:
+        import io
+        df = self.rows.copy()
+        df["budget"] = df["budget"].astype(float)
+        df["seed"] = df["seed"].astype(np.int64)
+        df["value"] = df["value"].astype(float)
+        df = df.sort_values(["strategy", "budget", "seed", "metric"], kind="stable").reset_index(drop=True)
+        buf = io.BytesIO()
+        df.to_parquet(buf, index=False)
+        atomic_write_bytes(self.results_path, buf.getvalue())
+        atomic_write_bytes(self.extra_path, json.dumps(self.extra, indent=1, sort_keys=True).encode())
+
+    def cfg(self, strategy: str, seed: int, schedule=None, gamma: float = 0.5) -> LoopConfig:
+        return LoopConfig(strategy, schedule=tuple(schedule or self.preset.budgets), seed=seed, gamma=gamma,
+                          planner=self.preset.planner, planner_params=dict(self.preset.planner_params))
+
+    def run(self) -> pd.DataFrame:
+        t0 = time.perf_counter()
+        for seed in self.preset.seeds:
+            for s in self.preset.strategies:
+                if all(self._have(s, seed, b) for b in self.preset.budgets):
+                    continue
+                self.log(f"[bench] seed {seed} strategy {s}")
+                res = run_loop(self.pool, self.make_planner(), self.cfg(s, seed),
+                               os.path.join(self.out, "runs", s, f"seed{seed}"), resume=True,
+                               cache_dir=self.cache, sensor_inputs=self.sensor_inputs, progress=self.progress)
+                rows = []
+                for b, r in zip(self.preset.budgets, res):
+                    rows += metric_rows(r.metrics, s, b, seed)
+                    if s == "activead" and r.scores is not None and r.round == 0:
+                        self.extra.setdefault("overlap", {})[str(seed)] = overlap(r.scores, len(r.next_ids))
+                self._add(rows)
+            self._full(seed)
+            self._gammas(seed)
+        self.extra["wall_s"] = self.extra.get("wall_s", 0.0) + time.perf_counter() - t0
+        self._save()
+        return self.rows
+
+    def _full(self, seed: int) -> None:
+        if self._have("full", seed, 1.0):
+            return
+        from curation.metrics import evaluate
+        self.log(f"[bench] seed {seed} planner on 100% of the train split")
+        train, val = self.pool.split("train"), self.pool.split("val")
+        oracle = Oracle(self.pool, free_splits=("val",))
+        ids = train.clip_ids
+        oracle.reveal(ids)
+        fitted = self.make_planner().fit(train, ids, oracle, seed=fit_seed(seed, 99))
+        m = evaluate(val, fitted.predict(val, val.clip_ids), oracle.labels(val.clip_ids))
+        self._add(metric_rows(m, "full", 1.0, seed))
+
+    def _gammas(self, seed: int) -> None:
+        from curation import select as S
+        b0 = self.preset.budgets[0]
+        train = self.pool.split("train")
+        n0 = budgets(len(train), (b0,))[0]
+        for g in self.preset.gammas:
+            name = f"ed-gamma{g:g}"
+            alloc = S.ego_diversity(train, n0, gamma=g, seed=seed).allocation
+            self.extra.setdefault("allocation", {})[name] = alloc.groupby("subset")["picked"].sum().to_dict()
+            if self._have(name, seed, b0):
+                continue
+            self.log(f"[bench] seed {seed} Ego-Diversity γ = {g:g} at {b0:.0%}")
+            res = run_loop(self.pool, self.make_planner(), self.cfg("ego-diversity", seed, (b0,), gamma=g),
+                           os.path.join(self.out, "runs", name, f"seed{seed}"), resume=True,
+                           cache_dir=self.cache, progress=self.progress)
+            self._add(metric_rows(res[0].metrics, name, b0, seed))
+
+
+def overlap(scores: pd.DataFrame, n: int) -> dict:
+    """Pairwise overlap (fraction of n) of the top-n clips by DE, SC, AU and the mixture (Fig. 5)."""
+    n = max(int(n), 1)
+    tops = {}
+    for k, col in (("DE", "DE_norm"), ("SC", "SC_norm"), ("AU", "AU_norm"), ("mixture", "score")):
+        s = scores.reset_index().sort_values([col, "clip_id"], ascending=[False, True], kind="stable")
+        tops[k] = set(s["clip_id"].iloc[:n])
+    return {a: {b: len(tops[a] & tops[b]) / n for b in tops} for a in tops}
+
+
+# ---------------------------------------------------------------------------- the report
+def _fmt(mean, std):
+    if mean is None or not math.isfinite(mean):
+        return "—"
+    return f"{mean:.3f} ± {std:.3f}" if std is not None and math.isfinite(std) and std > 0 else f"{mean:.3f}"
+
+
+def _table(df: pd.DataFrame, strategies, metrics, budget_list) -> str:
+    head = "| strategy | budget | " + " | ".join(metrics) + " |"
+    lines = [head, "|" + "---|" * (2 + len(metrics))]
+    for s in strategies:
+        for b in budget_list:
+            sub = df[(df.strategy == s) & np.isclose(df.budget.astype(float), b)]
+            if sub.empty:
+                continue
+            cells = []
+            for m in metrics:
+                v = sub[sub.metric == m].value.astype(float)
+                cells.append(_fmt(v.mean() if len(v) else None, v.std(ddof=0) if len(v) > 1 else None))
+            lines.append(f"| {s} | {b:.0%} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def tables(results: pd.DataFrame, extra: dict, preset_budgets) -> dict[str, str]:
+    """The report's tables as markdown strings, keyed by name."""
+    out = {}
+    main = ["L2_1s", "L2_2s", "L2_3s", "L2_avg", "col_1s", "col_2s", "col_3s", "col_avg"]
+    t2 = [s for s in TABLE2 if s in set(results.strategy)]
+    out["Table 2: strategies × budget (L2 m, collision %)"] = _table(results, t2, main, preset_budgets) + \
+        "\n" + _table(results, ["full"], main, [1.0]).split("\n", 2)[-1]
+    t3 = [s for s in TABLE3 if s in set(results.strategy)]
+    out["Table 3: ablations"] = _table(results, t3, ["L2_avg", "col_avg"], preset_budgets)
+    gam = [s for s in sorted(set(results.strategy)) if s.startswith("ed-gamma")]
+    lines = ["| γ | DS | DR | NS | NR | L2_avg | col_avg |", "|---|---|---|---|---|---|---|"]
+    for s in gam:
+        a = extra.get("allocation", {}).get(s, {})
+        sub = results[results.strategy == s]
+        l2 = sub[sub.metric == "L2_avg"].value.astype(float)
+        col = sub[sub.metric == "col_avg"].value.astype(float)
+        lines.append(f"| {s.removeprefix('ed-gamma')} | " + " | ".join(str(int(a.get(k, 0))) for k in ("DS", "DR", "NS", "NR"))
+                     + f" | {_fmt(l2.mean(), l2.std(ddof=0))} | {_fmt(col.mean(), col.std(ddof=0))} |")
+    out[f"Table 4: γ at {preset_budgets[0]:.0%} (allocation per subset, metrics)"] = "\n".join(lines)
+    b30 = 0.3 if any(np.isclose(preset_budgets, 0.3)) else preset_budgets[-1]
+    groups = ["day", "night", "sunny", "rainy", "S", "L", "R", "O"]
+    ms = [f"L2_avg@{g}" for g in groups] + [f"col_avg@{g}" for g in groups]
+    out[f"Table 5: per condition and category at {b30:.0%}"] = _table(results, t2, ms, [b30])
+    ov = extra.get("overlap", {})
+    if ov:
+        first = ov[sorted(ov)[0]]
+        keys = list(first)
+        lines = ["| | " + " | ".join(keys) + " |", "|" + "---|" * (len(keys) + 1)]
+        for a in keys:
+            lines.append(f"| {a} | " + " | ".join(f"{np.mean([ov[s][a][b] for s in ov]):.2f}" for b in keys) + " |")
+        out["Fig. 5: overlap of the DE / SC / AU / mixture top-n (round 1, mean over seeds)"] = "\n".join(lines)
+    return out
+
+
+def check_complete(results: pd.DataFrame, preset: Preset) -> list[str]:
+    """Problems that make the report incomplete: missing rows or non-finite main metrics."""
+    bad = []
+    main = ["L2_avg", "col_avg", "L2_1s", "L2_3s"]
+    for seed in preset.seeds:
+        for s in preset.strategies:
+            for b in preset.budgets:
+                for m in main:
+                    v = results[(results.strategy == s) & (results.seed == seed) & np.isclose(results.budget, b)
+                                & (results.metric == m)].value
+                    if len(v) != 1 or not np.isfinite(float(v.iloc[0])):
+                        bad.append(f"{s} budget {b} seed {seed} {m}: {list(v)}")
+    return bad
+
+
+def write_report(out_dir: str, results: pd.DataFrame, extra: dict, preset: Preset, header: str,
+                 charts: list[str] = ()) -> str:
+    parts = [f"# activead benchmark\n\n{header}\n"]
+    for name, t in tables(results, extra, preset.budgets).items():
+        parts.append(f"## {name}\n\n{t}\n")
+    for c in charts:
+        parts.append(f"![{os.path.basename(c)}]({os.path.basename(c)})\n")
+    path = os.path.join(out_dir, "REPORT.md")
+    atomic_write_bytes(path, "\n".join(parts).encode())
+    return path

@@ -1,0 +1,180 @@
+"""`activead loop`, `activead curate` and `activead bench`."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from typing import Annotated
+
+import typer
+
+from curation.cli.app import app
+from curation.cli.common import DataRoot, Splits, TauC, Version, open_pool
+from curation.errors import ActiveADError
+
+Strategy = Annotated[str, typer.Option("--strategy", help="random, ego-diversity, coreset, vaal, activeft, activead, "
+                                                          "ed+de, ed+de+sc, ra+de+sc+au")]
+Planner = Annotated[str, typer.Option("--planner", help="Registered planner name.")]
+Epochs = Annotated[int | None, typer.Option("--epochs", min=1, help="Training epochs per round (planner default if unset).")]
+Seed = Annotated[int, typer.Option("--seed")]
+Gamma = Annotated[float, typer.Option("--gamma", help="Ego-Diversity exponent γ.")]
+Alpha = Annotated[float, typer.Option("--alpha", help="Weight of Soft Collision.")]
+Beta = Annotated[float, typer.Option("--beta", help="Weight of Agent Uncertainty.")]
+Resume = Annotated[bool, typer.Option("--resume", help="Continue a run in --out from its last finished round.")]
+EngineName = Annotated[str, typer.Option("--engine", help="local or ray (inference and scoring).")]
+RayAddress = Annotated[str | None, typer.Option("--ray-address", help="Address of a running Ray cluster.")]
+
+
+def parse_schedule(text: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise ActiveADError(f"--schedule must be comma-separated fractions, got '{text}'") from None
+    if not vals:
+        raise ActiveADError("--schedule is empty")
+    return vals
+
+
+def make_planner(name: str, epochs: int | None):
+    from curation.planner import get_planner
+    return get_planner(name, **({"epochs": epochs} if epochs else {}))
+
+
+def sensor_inputs_of(planner):
+    fn = getattr(planner, "sensor_inputs", None)
+    return fn if callable(fn) else None
+
+
+def make_engine(engine: str, ray_address: str | None):
+    if engine == "local" and ray_address is None:
+        return None
+    try:
+        from curation.engine import make_engine as mk
+    except ImportError as e:
+        raise ActiveADError(f"--engine {engine}: the engine module is not available ({e})") from None
+    return mk(engine, address=ray_address)
+
+
+@app.command("loop")
+def loop(out: Annotated[str, typer.Option("--out", help="Run folder (rounds are checkpointed here).")],
+         strategy: Strategy = "activead",
+         schedule: Annotated[str, typer.Option("--schedule", help="Cumulative budgets, fractions of the train split.")] = "0.1,0.2,0.3",
+         seed: Seed = 0, epochs: Epochs = None, planner: Planner = "lidar-bev", gamma: Gamma = 0.5,
+         tau_c: TauC = 4.0, alpha: Alpha = 1.0, beta: Beta = 1.0, resume: Resume = False,
+         dataroot: DataRoot = None, version: Version = None, splits: Splits = None,
+         cache: Annotated[str | None, typer.Option("--cache", help="Share trained rounds between runs here.")] = None,
+         engine: EngineName = "local", ray_address: RayAddress = None):
+    """Algorithm 1: train from scratch, predict on the unlabeled clips, select, per round."""
+    from curation.loop import LoopConfig, run_loop
+    pool = open_pool(dataroot, version, splits, None, tau_c)
+    p = make_planner(planner, epochs)
+    cfg = LoopConfig(strategy, schedule=parse_schedule(schedule), seed=seed, gamma=gamma, tau_c=tau_c, alpha=alpha,
+                     beta=beta, planner=planner, planner_params={"epochs": epochs} if epochs else {})
+    eng = make_engine(engine, ray_address)
+    try:
+        res = run_loop(pool, p, cfg, out, resume=resume, cache_dir=cache, sensor_inputs=sensor_inputs_of(p), engine=eng)
+    finally:
+        if eng is not None:
+            eng.close()
+    for r in res:
+        m = r.metrics
+        typer.echo(f"round {r.round}: {r.budget} labeled clips  val L2 avg {m['L2']['avg']:.3f} m  "
+                   f"collision avg {m['collision']['avg']:.3f} %  -> {len(r.next_ids)} selected next")
+    typer.echo(f"run folder: {os.path.abspath(out)}")
+
+
+@app.command("curate")
+def curate(out: Annotated[str, typer.Option("--out", help="Manifest of every clip to label (JSON + CSV twin).")],
+           budget: Annotated[float, typer.Option("--budget", help="Fraction of the train split to label.")] = 0.3,
+           rounds: Annotated[int, typer.Option("--rounds", min=1, help="Selection rounds (the budget in equal steps).")] = 3,
+           seed: Seed = 0, epochs: Epochs = None, planner: Planner = "lidar-bev", gamma: Gamma = 0.5,
+           tau_c: TauC = 4.0, alpha: Alpha = 1.0, beta: Beta = 1.0, resume: Resume = False,
+           run_dir: Annotated[str | None, typer.Option("--run-dir", help="Where rounds are checkpointed (default: beside --out).")] = None,
+           dataroot: DataRoot = None, version: Version = None, splits: Splits = None,
+           engine: EngineName = "local", ray_address: RayAddress = None):
+    """The main job of a data lead: the ActiveAD schedule on the pool, ending in the manifest of
+    every clip to label, with a summary of what was chosen and why."""
+    from curation import loop as L
+    if not 0 < budget <= 1:
+        raise ActiveADError(f"--budget must be in (0, 1], got {budget}")
+    pool = open_pool(dataroot, version, splits, None, tau_c)
+    schedule = tuple(round(budget * (i + 1) / rounds, 6) for i in range(rounds))
+    p = make_planner(planner, epochs)
+    cfg = L.LoopConfig("activead", schedule=schedule, seed=seed, gamma=gamma, tau_c=tau_c, alpha=alpha, beta=beta,
+                       planner=planner, planner_params={"epochs": epochs} if epochs else {})
+    run_dir = run_dir or os.path.splitext(os.path.abspath(out))[0] + ".run"
+    eng = make_engine(engine, ray_address)
+    try:
+        _, summary = L.curate(pool, p, cfg, run_dir, out, resume=resume, sensor_inputs=sensor_inputs_of(p), engine=eng)
+    finally:
+        if eng is not None:
+            eng.close()
+    typer.echo(format_summary(summary))
+    with open(os.path.splitext(os.path.abspath(out))[0] + ".summary.json", "w") as f:
+        json.dump(summary, f, indent=1)
+    typer.echo(f"manifest: {os.path.abspath(out)} ({summary['chosen']} clips)")
+
+
+def format_summary(s: dict) -> str:
+    lines = [f"chose {s['chosen']} of {s['pool']} training clips"]
+    for col in ("subset", "category"):
+        parts = [f"{k} {v['count']} ({100 * v['chosen']:.0f}% vs {100 * v['pool']:.0f}% of the pool)" for k, v in s[col].items()]
+        lines.append(f"  {col}: " + ", ".join(parts))
+    for r in s["rounds"]:
+        t = f"  round {r['round']}: {r['labeled']} labeled"
+        if "val_L2_avg" in r:
+            t += f", val L2 avg {r['val_L2_avg']:.3f} m, collision avg {r['val_collision_avg']:.3f} %"
+        if "criteria" in r:
+            t += ", picks vs candidates: " + ", ".join(
+                f"{k} {v['picked_mean']:.3g}/{v['candidates_mean']:.3g}" for k, v in r["criteria"].items())
+        lines.append(t)
+    return "\n".join(lines)
+
+
+@app.command("bench")
+def bench(out: Annotated[str, typer.Option("--out", help="Benchmark folder (results.parquet, REPORT.md, charts).")],
+          preset: Annotated[str, typer.Option("--preset", help="quick or full.")] = "quick",
+          seeds: Annotated[str | None, typer.Option("--seeds", help="Comma-separated seeds (preset default if unset).")] = None,
+          planner: Annotated[str | None, typer.Option("--planner", help="Planner (preset default if unset).")] = None,
+          epochs: Epochs = None,
+          dataroot: DataRoot = None, version: Version = None, splits: Splits = None):
+    """Every strategy × budget × seed, the 100% planner, the γ sweep; writes results.parquet and REPORT.md."""
+    from dataclasses import replace
+
+    from curation import benchmark as B
+    if preset not in B.PRESETS:
+        raise ActiveADError(f"--preset must be one of {', '.join(B.PRESETS)}, got '{preset}'")
+    pr = B.PRESETS[preset]
+    if seeds:
+        pr = replace(pr, seeds=tuple(int(s) for s in seeds.split(",")))
+    if planner:
+        pr = replace(pr, planner=planner)
+    if epochs:
+        pr = replace(pr, planner_params={**pr.planner_params, "epochs": epochs})
+    pool = open_pool(dataroot, version, splits, None, 4.0)
+    probe = make_planner(pr.planner, pr.planner_params.get("epochs"))
+    t0 = time.perf_counter()
+    b = B.Benchmark(pool, out, pr, lambda: make_planner(pr.planner, pr.planner_params.get("epochs")),
+                    sensor_inputs=sensor_inputs_of(probe))
+    results = b.run()
+    charts = []
+    try:
+        from curation.viz.charts import metric_budget_chart, save_png
+        for m in ("L2_avg", "col_avg"):
+            path = os.path.join(b.out, f"{m}_vs_budget.png")
+            save_png(metric_budget_chart(results[results.strategy.isin(B.TABLE2 + ("full",))], m), path)
+            charts.append(path)
+    except ImportError:
+        pass
+    header = (f"preset `{preset}`, planner `{pr.planner}` {pr.planner_params}, seeds {list(pr.seeds)}, "
+              f"{len(b.pool.split('train'))} train / {len(b.pool.split('val'))} val clips of "
+              f"`{pool.source.dataroot}` ({pool.source.version}); machine: {platform.node()} "
+              f"({os.cpu_count()} CPUs, {platform.processor() or platform.machine()}); wall time this call "
+              f"{time.perf_counter() - t0:.0f} s, all calls {b.extra.get('wall_s', 0):.0f} s.")
+    report = B.write_report(b.out, results, b.extra, pr, header, charts)
+    missing = B.check_complete(results, pr)
+    typer.echo(f"results: {b.results_path}\nreport: {report}")
+    if missing:
+        raise ActiveADError(f"the benchmark is incomplete: {len(missing)} missing or non-finite cells, first: {missing[0]}")
