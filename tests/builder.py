@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import os
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
@@ -122,10 +123,10 @@ def _pose(spec: SceneSpec, t: np.ndarray):
 
 def _box_points(center, yaw, size, rng, n=60):
     """Points on the faces of a box (global): center (3), yaw, size [w, l, h]."""
-    w, l, h = size
-    u = rng.uniform(-0.5, 0.5, size=(n, 3)) * np.array([l, w, h])
+    w, length, h = size
+    u = rng.uniform(-0.5, 0.5, size=(n, 3)) * np.array([length, w, h])
     face = rng.integers(0, 2, size=n)
-    u[face == 0, 0] = np.sign(u[face == 0, 0]) * l / 2
+    u[face == 0, 0] = np.sign(u[face == 0, 0]) * length / 2
     u[face == 1, 1] = np.sign(u[face == 1, 1]) * w / 2
     c, s = math.cos(yaw), math.sin(yaw)
     return np.stack([center[0] + c * u[:, 0] - s * u[:, 1], center[1] + s * u[:, 0] + c * u[:, 1],
@@ -149,15 +150,14 @@ def random_scenes(n: int, seed: int = 0, first: int = 100) -> list[SceneSpec]:
         kind = rng.choice(["straight", "left", "right", "lanes", "creep"], p=[0.45, 0.17, 0.17, 0.13, 0.08])
         v = float(rng.uniform(3.0, 14.0))
         if kind == "straight":
-            path = (lambda v: lambda t: path_straight(t, v))(v)
+            path = partial(path_straight, v=v)
         elif kind in ("left", "right"):
-            sign = 1.0 if kind == "left" else -1.0
             t_on, r = float(rng.uniform(2.0, 12.0)), float(rng.uniform(8.0, 20.0))
-            path = (lambda sign, v, t_on, r: lambda t: path_turn(t, sign, min(v, 8.0), t_on, r))(sign, v, t_on, r)
+            path = partial(path_turn, sign=1.0 if kind == "left" else -1.0, v=min(v, 8.0), t_on=t_on, radius=r)
         elif kind == "lanes":
-            path = (lambda v: lambda t: path_lane_changes(t, v))(v)
+            path = partial(path_lane_changes, v=v)
         else:
-            path = (lambda v: lambda t: path_creep(t, v))(float(rng.uniform(0.1, 1.0)))
+            path = partial(path_creep, v=float(rng.uniform(0.1, 1.0)))
         cond = conds[int(rng.choice(4, p=[0.6, 0.2, 0.15, 0.05]))]
         out.append(SceneSpec(f"scene-{first + i:04d}", f"{cond}, {kind}", path,
                              can=bool(rng.random() < 0.7), split="train" if rng.random() < 0.7 else "val",

@@ -43,7 +43,16 @@ def make_planner(name: str, epochs: int | None):
 
 
 def sensor_inputs_of(planner):
+    """The planner's raw-input rasters for VAAL and ActiveFT's encoder; a planner without its own
+    (ego-mlp, constant velocity) borrows the built-in LiDAR planner's BEV when it is installed."""
     fn = getattr(planner, "sensor_inputs", None)
+    if callable(fn):
+        return fn
+    try:
+        from curation.planner import get_planner
+        fn = getattr(get_planner("lidar-bev"), "sensor_inputs", None)
+    except ActiveADError:
+        return None
     return fn if callable(fn) else None
 
 

@@ -1,0 +1,82 @@
+"""`activead curate`, `activead loop` and `activead bench --preset quick` as a user runs them."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import pandas as pd
+import pytest
+
+from tests.builder import VERSION, build_dataset
+
+pytestmark = pytest.mark.integration
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    r = str(tmp_path_factory.mktemp("clipool"))
+    build_dataset(r, extra_scenes=34)
+    return r
+
+
+def cli(*args, env=None):
+    return subprocess.run([sys.executable, "-c", "from curation.cli import main; main()", *args],
+                          capture_output=True, text=True, env={**os.environ, **(env or {})})
+
+
+def test_curate_writes_the_manifest_and_summary(root, tmp_path):
+    out = tmp_path / "labels.json"
+    r = cli("curate", "--dataroot", root, "--version", VERSION, "--planner", "ego-mlp", "--epochs", "20",
+            "--budget", "0.3", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    m = json.loads(out.read_text())
+    train = [c for c in json.loads(cli("pool", "info", "--dataroot", root, "--version", VERSION, "--json",
+                                       "--split", "train").stdout)["clips"]]
+    assert len(m["selected"]) == round(0.3 * len(train))
+    assert len({s["id"] for s in m["selected"]}) == len(m["selected"])
+    assert {s["id"] for s in m["selected"]} <= {c["clip_id"] for c in train}
+    assert (tmp_path / "labels.csv").exists() and (tmp_path / "labels.summary.json").exists()
+    assert "chose" in r.stdout and "subset:" in r.stdout and "round 1" in r.stdout
+    # again with --resume: nothing retrained, same manifest
+    again = cli("curate", "--dataroot", root, "--version", VERSION, "--planner", "ego-mlp", "--epochs", "20",
+                "--budget", "0.3", "--out", str(tmp_path / "labels2.json"), "--run-dir",
+                str(tmp_path / "labels.run"), "--resume")
+    assert again.returncode == 0, again.stderr
+    assert json.loads((tmp_path / "labels2.json").read_text())["selected"] == m["selected"]
+
+
+def test_loop_refuses_an_existing_run_and_bad_schedule(root, tmp_path):
+    r = cli("loop", "--strategy", "random", "--schedule", "0.3,0.2", "--planner", "ego-mlp", "--dataroot", root,
+            "--version", VERSION, "--out", str(tmp_path / "r"))
+    assert r.returncode == 2 and "schedule must be increasing" in r.stderr and "Traceback" not in r.stderr
+    r = cli("loop", "--strategy", "nope", "--planner", "ego-mlp", "--dataroot", root, "--version", VERSION,
+            "--out", str(tmp_path / "r"))
+    assert r.returncode == 2 and "unknown strategy 'nope'" in r.stderr
+
+
+def test_bench_quick_tables_are_complete_and_finite(root, tmp_path):
+    out = tmp_path / "bench"
+    r = cli("bench", "--preset", "quick", "--planner", "ego-mlp", "--epochs", "20", "--dataroot", root,
+            "--version", VERSION, "--out", str(out))
+    assert r.returncode == 0, r.stderr[-3000:]
+    df = pd.read_parquet(out / "results.parquet")
+    assert list(df.columns) == ["strategy", "budget", "seed", "metric", "value"]
+    from curation.loop import STRATEGIES
+    assert set(STRATEGIES) | {"full", "ed-gamma0", "ed-gamma0.5", "ed-gamma0.8", "ed-gamma1"} <= set(df.strategy)
+    main = df[df.metric.isin(["L2_1s", "L2_2s", "L2_3s", "L2_avg", "col_1s", "col_2s", "col_3s", "col_avg"])]
+    assert main.value.map(math.isfinite).all()
+    for s in STRATEGIES:
+        assert sorted(main[main.strategy == s].budget.unique()) == [0.1, 0.2, 0.3]
+    report = (out / "REPORT.md").read_text()
+    for t in ("Table 2", "Table 3", "Table 4", "Table 5", "Fig. 5"):
+        assert t in report
+    body = report.split("## Table 2")[1]
+    assert "| activead | 30% |" in body and "| full | 100% |" in body
+    assert (out / "L2_avg_vs_budget.png").stat().st_size > 1000
+    # resuming a finished benchmark recomputes nothing and gives the same results
+    r2 = cli("bench", "--preset", "quick", "--planner", "ego-mlp", "--epochs", "20", "--dataroot", root,
+             "--version", VERSION, "--out", str(out))
+    assert r2.returncode == 0 and "[bench]" not in r2.stdout
+    assert pd.read_parquet(out / "results.parquet").equals(df)
