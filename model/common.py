@@ -1,0 +1,109 @@
+"""Shared pieces of the built-in planners: ego-state features, checkpoints, seeding, empty agents."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+
+import numpy as np
+import torch
+
+from curation.errors import ActiveADError
+from curation.outputs import PlannerOutputs
+from curation.pool import Pool
+from curation.pool.writer import atomic_write_bytes
+
+STEP_S = 0.5
+TIMES = STEP_S * np.arange(1, 7)          # (6,) s, the future steps
+MAX_THREADS = 2
+THREADS_ENV = "ACTIVEAD_TORCH_THREADS"   # torch intra-op threads (default 1, at most 2)
+
+
+class CheckpointError(ActiveADError):
+    """A checkpoint file that is missing, malformed or for another planner."""
+
+
+def ego_state(pool: Pool, rows: np.ndarray) -> np.ndarray:
+    """(F, 6) float32 [speed/10, accel/3, yaw_rate/0.5, one-hot command (right, left, straight)]."""
+    fr = pool.frames
+    speed = fr["speed"].to_numpy(np.float64)[rows]
+    accel = fr["accel"].to_numpy(np.float64)[rows]
+    yr = fr["yaw_rate"].to_numpy(np.float64)[rows]
+    cmd = pool.command_index[rows].astype(np.int64)
+    x = np.zeros((len(rows), 6), dtype=np.float32)
+    x[:, 0], x[:, 1], x[:, 2] = speed / 10.0, accel / 3.0, yr / 0.5
+    x[np.arange(len(rows)), 3 + cmd] = 1.0
+    return np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def constant_velocity_plan(speed: np.ndarray) -> np.ndarray:
+    """(F,) m/s -> (F, 3, 6, 2): straight ahead at the current speed, the same for every command."""
+    speed = np.nan_to_num(np.asarray(speed, dtype=np.float64))
+    plan = np.zeros((len(speed), 3, 6, 2), dtype=np.float32)
+    plan[..., 0] = speed[:, None, None] * TIMES[None, None, :]
+    return plan
+
+
+def empty_agents(n_frames: int, k: int = 6) -> dict:
+    """PlannerOutputs agent fields for frames without agents."""
+    return dict(agent_offsets=np.zeros(n_frames + 1, dtype=np.int64), agent_xy=np.zeros((0, 2)),
+                agent_score=np.zeros(0), agent_class=np.zeros(0), agent_traj=np.zeros((0, k, 6, 2)),
+                agent_mode_prob=np.zeros((0, k)))
+
+
+def outputs_for_rows(pool: Pool, rows: np.ndarray, plan: np.ndarray, embedding=None, **agents) -> PlannerOutputs:
+    agents = agents or empty_agents(len(rows))
+    return PlannerOutputs(sample_token=pool.frames["sample_token"].to_numpy(dtype=str)[rows], ego_plan=plan,
+                          embedding=embedding, **agents)
+
+
+def seed_everything(seed: int) -> None:
+    torch.manual_seed(int(seed))
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    set_threads()
+
+
+def set_threads() -> int:
+    """torch threads from $ACTIVEAD_TORCH_THREADS (default 1, capped at 2). On a shared 2-core
+    machine two threads under contention train ~9x slower than one (OpenMP waits)."""
+    try:
+        n = int(os.environ.get(THREADS_ENV, "1"))
+    except ValueError:
+        n = 1
+    n = max(1, min(n, MAX_THREADS))
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+    return n
+
+
+def save_checkpoint(path: str, planner: str, config: dict, state: dict | None = None) -> None:
+    """One file: {"planner", "config" (a JSON string), "state" (tensors)}; written atomically."""
+    buf = io.BytesIO()
+    torch.save({"format": "activead.checkpoint/v1", "planner": planner, "config": json.dumps(config, sort_keys=True),
+                "state": {k: v.detach().cpu() for k, v in (state or {}).items()}}, buf)
+    atomic_write_bytes(os.path.abspath(path), buf.getvalue())
+
+
+def load_checkpoint(path: str, planner: str | None = None) -> tuple[str, dict, dict]:
+    """(planner name, config, state) read with ``weights_only=True``."""
+    if not os.path.exists(path):
+        raise CheckpointError(f"{path}: checkpoint not found")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(ck, dict) or ck.get("format") != "activead.checkpoint/v1":
+        raise CheckpointError(f"{path}: field 'format' is not 'activead.checkpoint/v1'")
+    if planner is not None and ck.get("planner") != planner:
+        raise CheckpointError(f"{path}: field 'planner' is '{ck.get('planner')}', expected '{planner}'")
+    try:
+        config = json.loads(ck["config"])
+    except (KeyError, TypeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{path}: field 'config' is not JSON ({e})") from None
+    return ck["planner"], config, ck.get("state", {})
+
+
+def checkpoint_planner(path: str) -> str:
+    """The planner name a checkpoint was written by."""
+    return load_checkpoint(path)[0]

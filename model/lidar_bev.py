@@ -1,0 +1,283 @@
+"""The built-in LiDAR BEV planner (DESIGN.md §5).
+
+Training reads boxes and agent futures only through the Oracle (``reveal``) and the recorded ego
+trajectory from the Pool. Losses: CenterNet focal loss on per-class centre heatmaps, L1 on box
+offset / log size / yaw, winner-takes-all L1 + cross-entropy over K motion modes, L1 on the plan
+of the recorded command (VAD's convention). AdamW, cosine schedule, lr 2e-4, weight decay 0.01.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm.auto import tqdm
+
+from curation.errors import ActiveADError
+from curation.outputs import PlannerOutputs
+from curation.pool import Pool
+from model.bev import BEVConfig, load_bev
+from model.common import (
+    ego_state,
+    load_checkpoint,
+    outputs_for_rows,
+    save_checkpoint,
+    seed_everything,
+    set_threads,
+)
+from model.net import BEVNet, bev_input
+
+STRIDE = 4
+SIGMA_CELLS = np.array([1.0, 0.6, 0.6])      # heatmap Gaussian per class, in output cells
+
+
+@dataclass
+class LidarBEVConfig:
+    epochs: int = 20
+    batch_size: int = 64
+    lr: float = 2e-3               # the paper's 2e-4 is for ~200k steps; we take ~2k (see bench/planner.py)
+    weight_decay: float = 0.01
+    plan_lr_mult: float = 5.0      # the planning heads learn at lr × this
+    width: int = 16
+    modes: int = 6
+    max_agents: int = 48
+    frame_stride: int = 4          # train on every n-th frame of a clip per epoch (rotating offset)
+    score_min: float = 0.1         # detections kept in the outputs
+    top_k: int = 40
+    half_range: float = 32.0
+    resolution: float = 0.5
+    history: int = 2
+
+    @property
+    def bev(self) -> BEVConfig:
+        return BEVConfig(self.half_range, self.resolution, self.history)
+
+
+# ----------------------------------------------------------------------------- targets
+def build_targets(labels, cfg: LidarBEVConfig) -> dict[str, np.ndarray]:
+    """Per-frame padded agent targets and heatmaps from Labels (frames in the Labels' order)."""
+    G = cfg.bev.size // STRIDE
+    cell_m = cfg.resolution * STRIDE
+    Fn, Am = labels.n_frames, cfg.max_agents
+    frame = labels.frame_of_agent()
+    u = (labels.xy + cfg.half_range) / cell_m                       # (A, 2) in output cells
+    inside = (u >= 0).all(1) & (u < G).all(1)
+    d = np.hypot(labels.xy[:, 0], labels.xy[:, 1])
+    order = np.lexsort((d, frame))
+    order = order[inside[order]]
+    f_o = frame[order]
+    first = np.searchsorted(f_o, f_o, side="left")
+    slot = np.arange(len(order)) - first
+    ok = slot < Am
+    a, f, s = order[ok], f_o[ok], slot[ok]
+    ci = np.floor(u[a]).astype(np.int64)
+    t = {"cls": np.full((Fn, Am), -1, np.int64), "cell": np.zeros((Fn, Am), np.int64),
+         "off": np.zeros((Fn, Am, 2), np.float32), "size": np.zeros((Fn, Am, 2), np.float32),
+         "yaw": np.zeros((Fn, Am, 2), np.float32), "mot": np.zeros((Fn, Am, 6, 2), np.float32),
+         "mmask": np.zeros((Fn, Am, 6), np.float32)}
+    t["cls"][f, s] = labels.cls[a]
+    t["cell"][f, s] = ci[:, 0] * G + ci[:, 1]
+    t["off"][f, s] = u[a] - ci - 0.5
+    t["size"][f, s] = np.log(np.maximum(labels.size[a], 0.1))
+    t["yaw"][f, s] = np.stack([np.sin(labels.yaw[a]), np.cos(labels.yaw[a])], -1)
+    t["mot"][f, s] = (labels.fut[a] - labels.xy[a][:, None]) * labels.fut_mask[a][..., None]
+    t["mmask"][f, s] = labels.fut_mask[a]
+    # Gaussian heatmaps, peak 1 at the centre cell, max over agents of a class
+    heat = np.zeros((Fn, 3, G, G), np.float32)
+    r = 3
+    off = np.arange(-r, r + 1)
+    gi = ci[:, 0, None, None] + off[None, :, None]
+    gj = ci[:, 1, None, None] + off[None, None, :]
+    sig = SIGMA_CELLS[labels.cls[a]][:, None, None]
+    val = np.exp(-((gi - ci[:, 0, None, None]) ** 2 + (gj - ci[:, 1, None, None]) ** 2) / (2 * sig ** 2))
+    gi, gj = np.broadcast_arrays(gi, gj)
+    ok = (gi >= 0) & (gi < G) & (gj >= 0) & (gj < G)
+    k = np.broadcast_to(np.arange(len(a))[:, None, None], ok.shape)[ok]
+    np.maximum.at(heat, (f[k], labels.cls[a][k], gi[ok], gj[ok]), val.astype(np.float32)[ok])
+    t["heat"] = (heat * 255).round().astype(np.uint8)
+    return t
+
+
+def _gather(m: torch.Tensor, cell: torch.Tensor) -> torch.Tensor:
+    """(B, C, G, G), (B, A) -> (B, A, C)."""
+    B, C = m.shape[:2]
+    return torch.gather(m.reshape(B, C, -1), 2, cell[:, None, :].expand(-1, C, -1)).transpose(1, 2)
+
+
+def losses(out: dict, batch: dict, modes: int, agent_heads) -> dict[str, torch.Tensor]:
+    heat_t = batch["heat"].float() / 255.0
+    p = torch.sigmoid(out["heat"]).clamp(1e-4, 1 - 1e-4)
+    pos = heat_t >= 0.999
+    n_pos = pos.sum().clamp(min=1)
+    focal = -(torch.where(pos, (1 - p) ** 2 * torch.log(p), (1 - heat_t) ** 4 * p ** 2 * torch.log(1 - p))).sum() / n_pos
+    valid = (batch["cls"] >= 0).float()                                  # (B, A)
+    nv = valid.sum().clamp(min=1)
+    heads = agent_heads(_gather(out["feat"], batch["cell"]))             # at the agents' cells
+    box_t = torch.cat([batch["off"], batch["size"], batch["yaw"]], dim=-1)
+    l_box = ((heads["box"] - box_t).abs().sum(-1) * valid).sum() / nv
+    B = batch["cls"].shape[0]
+    mm = batch["mmask"][:, :, None, :]                                   # (B, A, 1, 6)
+    err = ((heads["motion"] - batch["mot"][:, :, None]).abs().sum(-1) * mm).sum(-1) / mm.sum(-1).clamp(min=1)
+    best = err.argmin(-1)                                                # winner takes all
+    has = valid * (batch["mmask"].sum(-1) > 0).float()
+    nh = has.sum().clamp(min=1)
+    l_mot = (err.gather(-1, best[..., None])[..., 0] * has).sum() / nh
+    logits = heads["mode"]
+    l_cls = (F.cross_entropy(logits.reshape(-1, modes), best.reshape(-1), reduction="none") * has.reshape(-1)).sum() / nh
+    plan = out["plan"][torch.arange(B), batch["cmd"]]
+    pm = batch["ego_mask"]
+    l_plan = ((plan - batch["ego_fut"]).abs().sum(-1) * pm).sum() / pm.sum().clamp(min=1)
+    total = focal + l_box + 0.2 * l_mot + 0.5 * l_cls + l_plan
+    return {"total": total, "heat": focal, "box": l_box, "motion": l_mot, "mode": l_cls, "plan": l_plan}
+
+
+# ----------------------------------------------------------------------------- planner
+class FittedLidarBEV:
+    name = "lidar-bev"
+
+    def __init__(self, config: LidarBEVConfig, net: BEVNet, history: list[dict] | None = None):
+        self.config, self.net = config, net.eval()
+        self.history = history or []
+
+    def save(self, path: str) -> None:
+        save_checkpoint(path, self.name, {**asdict(self.config), "history": self.history}, self.net.state_dict())
+
+    def forward_rows(self, pool: Pool, clip_ids, progress: bool = False, clips_per_chunk: int = 64):
+        """Raw network outputs for every key frame of the clips, in batches of 128 frames (a
+        generator of (first row, outputs)); the BEV is read a chunk of clips at a time."""
+        cfg = self.config
+        set_threads()
+        clip_ids = list(clip_ids)
+        self.net.eval()
+        start = 0
+        for c in range(0, len(clip_ids), clips_per_chunk):
+            chunk = clip_ids[c:c + clips_per_chunk]
+            bev = load_bev(pool, chunk, cfg.bev, progress=progress)
+            ego = ego_state(pool, pool.frame_rows(chunk))
+            with torch.no_grad():
+                for s in range(0, len(ego), 128):
+                    x = bev_input(torch.from_numpy(bev[s:s + 128]))
+                    yield start + s, self.net(x, torch.from_numpy(ego[s:s + 128]))
+            start += len(ego)
+
+    def predict(self, pool: Pool, clip_ids, progress: bool = False) -> PlannerOutputs:
+        cfg = self.config
+        clip_ids = list(clip_ids)
+        rows = pool.frame_rows(clip_ids)
+        G = cfg.bev.size // STRIDE
+        cell_m = cfg.resolution * STRIDE
+        plans, embs, parts = [], [], []
+        bar = tqdm(total=len(rows), desc="predict", unit="frame", disable=not progress)
+        for _, out in self.forward_rows(pool, clip_ids, progress=progress):
+            plans.append(out["plan"].numpy())
+            embs.append(out["embedding"].numpy())
+            parts.append(decode(out, cfg, G, cell_m, self.net.agent_heads))
+            bar.update(len(plans[-1]))
+        bar.close()
+        if not plans:
+            plans, embs = [np.zeros((0, 3, 6, 2))], [np.zeros((0, 128))]
+            parts = [(np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros((0, cfg.modes, 6, 2)),
+                      np.zeros((0, cfg.modes)))]
+        counts = np.concatenate([p[0] for p in parts])
+        agents = dict(agent_offsets=np.concatenate([[0], np.cumsum(counts)]),
+                      agent_xy=np.concatenate([p[1] for p in parts]), agent_score=np.concatenate([p[2] for p in parts]),
+                      agent_class=np.concatenate([p[3] for p in parts]), agent_traj=np.concatenate([p[4] for p in parts]),
+                      agent_mode_prob=np.concatenate([p[5] for p in parts]))
+        return outputs_for_rows(pool, rows, np.concatenate(plans), np.concatenate(embs), **agents)
+
+
+def decode(out: dict, cfg: LidarBEVConfig, G: int, cell_m: float, agent_heads):
+    """Peaks of the heatmaps (3×3 max) -> per-frame counts and agent arrays (frame-major)."""
+    heat = torch.sigmoid(out["heat"])
+    B = heat.shape[0]
+    peak = heat * (F.max_pool2d(heat, 3, stride=1, padding=1) == heat)
+    k = min(cfg.top_k, peak[0].numel())
+    score, idx = peak.reshape(B, -1).topk(k, dim=1)
+    cls = idx // (G * G)
+    cell = idx % (G * G)
+    keep = score >= cfg.score_min
+    heads = agent_heads(_gather(out["feat"], cell))
+    ci = torch.stack([cell // G, cell % G], -1).float()
+    xy = (ci + 0.5 + heads["box"][..., :2]) * cell_m - cfg.half_range
+    traj = xy[:, :, None, None, :] + heads["motion"]
+    prob = torch.softmax(heads["mode"], dim=-1)
+    counts = keep.sum(1).numpy().astype(np.int64)
+    m = keep.numpy()
+    return (counts, xy.numpy()[m], score.numpy()[m], cls.numpy()[m], traj.numpy()[m], prob.numpy()[m])
+
+
+class LidarBEVPlanner:
+    """The built-in LiDAR planner; parameters only in ``__init__`` (see :class:`LidarBEVConfig`)."""
+
+    name = "lidar-bev"
+
+    def __init__(self, **params):
+        self.config = LidarBEVConfig(**params)
+
+    def get_params(self) -> dict:
+        return asdict(self.config)
+
+    def fit(self, pool: Pool, labeled_ids, oracle, seed: int, epochs: int | None = None,
+            progress: bool = False) -> FittedLidarBEV:
+        cfg = self.config if epochs is None else LidarBEVConfig(**{**asdict(self.config), "epochs": int(epochs)})
+        seed_everything(seed)
+        ids = list(labeled_ids)
+        labels = oracle.reveal(ids)
+        rows = pool.frame_rows(ids)
+        lrows = labels.rows_for_tokens(pool.frames["sample_token"].to_numpy(dtype=str)[rows])
+        if (lrows < 0).any():
+            raise ActiveADError(f"the Oracle returned no labels for {int((lrows < 0).sum())} key frames of the labeled clips")
+        labels = labels.take(lrows)                    # frames in this pool's order
+        bev = torch.from_numpy(load_bev(pool, ids, cfg.bev, progress=progress))
+        tg = {k: torch.from_numpy(v) for k, v in build_targets(labels, cfg).items()}
+        tg["ego"] = torch.from_numpy(ego_state(pool, rows))
+        tg["cmd"] = torch.from_numpy(pool.command_index[rows].astype(np.int64))
+        tg["ego_fut"] = torch.from_numpy(pool.ego_fut[rows].astype(np.float32))
+        tg["ego_mask"] = torch.from_numpy(pool.ego_fut_mask[rows].astype(np.float32))
+        frame_idx = pool.frames["frame_idx"].to_numpy()[rows]
+        net = BEVNet(cfg.width, cfg.modes).to(memory_format=torch.channels_last)
+        plan_ids = {id(p) for p in net.plan_parameters()}
+        groups = [{"params": [p for p in net.parameters() if id(p) not in plan_ids], "lr": cfg.lr},
+                  {"params": net.plan_parameters(), "lr": cfg.lr * cfg.plan_lr_mult}]
+        opt = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        steps_per_epoch = [int(np.ceil(((frame_idx + e) % cfg.frame_stride == 0).sum() / cfg.batch_size))
+                           for e in range(cfg.epochs)]
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(sum(steps_per_epoch), 1))
+        rng = np.random.default_rng(seed)
+        history = []
+        bar = tqdm(total=sum(steps_per_epoch) * cfg.batch_size, desc="train", unit="sample", disable=not progress)
+        net.train()
+        for e in range(cfg.epochs):
+            sel = np.flatnonzero((frame_idx + e) % cfg.frame_stride == 0)
+            perm = sel[rng.permutation(len(sel))]
+            t0, tot, nb = time.perf_counter(), 0.0, 0
+            for s in range(0, len(perm), cfg.batch_size):
+                b = torch.from_numpy(np.sort(perm[s:s + cfg.batch_size]))
+                batch = {k: v[b] for k, v in tg.items()}
+                x = bev_input(bev[b])
+                out = net(x, batch["ego"])
+                ls = losses(out, batch, cfg.modes, net.agent_heads)
+                opt.zero_grad(set_to_none=True)
+                ls["total"].backward()
+                opt.step()
+                sched.step()
+                tot += float(ls["total"].detach())
+                nb += 1
+                bar.update(len(b))
+            dt = time.perf_counter() - t0
+            history.append({"epoch": e, "loss": tot / max(nb, 1), "samples": int(len(perm)),
+                            "samples_per_s": len(perm) / max(dt, 1e-9)})
+            bar.set_postfix(loss=f"{history[-1]['loss']:.3f}")
+        bar.close()
+        return FittedLidarBEV(cfg, net, history)
+
+    def load(self, path: str) -> FittedLidarBEV:
+        _, config, state = load_checkpoint(path, self.name)
+        history = config.pop("history", [])
+        cfg = LidarBEVConfig(**config)
+        net = BEVNet(cfg.width, cfg.modes)
+        net.load_state_dict(state)
+        return FittedLidarBEV(cfg, net.to(memory_format=torch.channels_last), history)

@@ -1,0 +1,134 @@
+"""Reference planners that keep the built-in one honest: constant velocity and the ego-status MLP
+("ego status is all you need"). Neither looks at agents: their agent heads are empty."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from curation.outputs import PlannerOutputs
+from curation.pool import Pool
+from model.common import (
+    TIMES,
+    constant_velocity_plan,
+    ego_state,
+    load_checkpoint,
+    outputs_for_rows,
+    save_checkpoint,
+    seed_everything,
+)
+
+
+class FittedConstantVelocity:
+    name = "constant-velocity"
+
+    def predict(self, pool: Pool, clip_ids) -> PlannerOutputs:
+        rows = pool.frame_rows(clip_ids)
+        return outputs_for_rows(pool, rows, constant_velocity_plan(pool.frames["speed"].to_numpy()[rows]))
+
+    def save(self, path: str) -> None:
+        save_checkpoint(path, self.name, {})
+
+
+class ConstantVelocity:
+    """Straight ahead at the current speed for every command. No learning, no labels."""
+
+    name = "constant-velocity"
+
+    def get_params(self) -> dict:
+        return {}
+
+    def fit(self, pool, labeled_ids, oracle, seed: int) -> FittedConstantVelocity:
+        return FittedConstantVelocity()
+
+    def load(self, path: str) -> FittedConstantVelocity:
+        load_checkpoint(path, self.name)
+        return FittedConstantVelocity()
+
+
+class _MLP(nn.Module):
+    def __init__(self, hidden: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(6, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                                 nn.Linear(hidden, 36))
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, x):
+        """x (B, 6) ego state -> (B, 3, 6, 2) plan: constant velocity plus a learned residual (m)."""
+        cv = (x[:, 0] * 10.0)[:, None, None] * torch.as_tensor(TIMES, dtype=x.dtype)[None, None, :]
+        base = torch.stack([cv, torch.zeros_like(cv)], dim=-1).expand(-1, 3, -1, -1)
+        return base + self.net(x).view(-1, 3, 6, 2)
+
+
+@dataclass
+class EgoMLPConfig:
+    hidden: int = 64
+    epochs: int = 300
+    lr: float = 3e-3
+    weight_decay: float = 0.01
+    batch_size: int = 1024
+
+
+class FittedEgoMLP:
+    name = "ego-mlp"
+
+    def __init__(self, config: EgoMLPConfig, net: _MLP):
+        self.config, self.net = config, net.eval()
+
+    def predict(self, pool: Pool, clip_ids) -> PlannerOutputs:
+        rows = pool.frame_rows(clip_ids)
+        with torch.no_grad():
+            plan = self.net(torch.from_numpy(ego_state(pool, rows))).numpy()
+        return outputs_for_rows(pool, rows, plan)
+
+    def save(self, path: str) -> None:
+        save_checkpoint(path, self.name, asdict(self.config), self.net.state_dict())
+
+
+class EgoMLP:
+    """Speed, acceleration, yaw rate and command -> a plan per command (L1 on the recorded command's)."""
+
+    name = "ego-mlp"
+
+    def __init__(self, hidden: int = 64, epochs: int = 300, lr: float = 3e-3, weight_decay: float = 0.01,
+                 batch_size: int = 1024):
+        self.config = EgoMLPConfig(hidden, epochs, lr, weight_decay, batch_size)
+
+    def get_params(self) -> dict:
+        return asdict(self.config)
+
+    def fit(self, pool: Pool, labeled_ids, oracle, seed: int, epochs: int | None = None) -> FittedEgoMLP:
+        cfg = self.config if epochs is None else EgoMLPConfig(**{**asdict(self.config), "epochs": int(epochs)})
+        seed_everything(seed)
+        rows = pool.frame_rows(list(labeled_ids))
+        x = torch.from_numpy(ego_state(pool, rows))
+        y = torch.from_numpy(pool.ego_fut[rows].astype(np.float32))
+        m = torch.from_numpy(pool.ego_fut_mask[rows].astype(np.float32))
+        cmd = torch.from_numpy(pool.command_index[rows].astype(np.int64))
+        net = _MLP(cfg.hidden)
+        opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(cfg.epochs, 1))
+        g = torch.Generator().manual_seed(int(seed))
+        n = len(rows)
+        for _ in range(cfg.epochs):
+            perm = torch.randperm(n, generator=g)
+            for s in range(0, n, cfg.batch_size):
+                b = perm[s:s + cfg.batch_size]
+                pred = net(x[b])[torch.arange(len(b)), cmd[b]]
+                loss = ((pred - y[b]).abs().sum(-1) * m[b]).sum() / m[b].sum().clamp(min=1)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+            sched.step()
+        return FittedEgoMLP(cfg, net)
+
+    def load(self, path: str) -> FittedEgoMLP:
+        _, config, state = load_checkpoint(path, self.name)
+        cfg = EgoMLPConfig(**config)
+        net = _MLP(cfg.hidden)
+        net.load_state_dict(state)
+        return FittedEgoMLP(cfg, net)

@@ -1,0 +1,101 @@
+"""The built-in planners: overfitting, the outputs contract, seeds, checkpoints, the registry."""
+
+import numpy as np
+import pytest
+import torch
+
+from curation.oracle import Oracle
+from curation.outputs import load_outputs, save_outputs
+from curation.planner import FittedPlanner, Planner, get_planner
+from curation.pool import load_nuscenes
+from model.common import CheckpointError
+from model.lidar_bev import LidarBEVPlanner
+
+
+@pytest.fixture(scope="module")
+def pool(dataset):
+    root, version, _ = dataset
+    return load_nuscenes(root, version)
+
+
+def _clip(pool, name):
+    return pool.clips.index[pool.clips["scene_name"] == name][0]
+
+
+def test_registry_names():
+    for name in ("lidar-bev", "constant-velocity", "ego-mlp"):
+        p = get_planner(name)
+        assert isinstance(p, Planner) and p.name == name
+
+
+def test_lidar_bev_overfits_a_handful_of_frames(pool):
+    cid = _clip(pool, "scene-0005")                       # 5 frames
+    planner = LidarBEVPlanner(epochs=150, lr=3e-3, weight_decay=0.0, frame_stride=1, batch_size=8)
+    fitted = planner.fit(pool, [cid], Oracle(pool), seed=0)
+    losses = [h["loss"] for h in fitted.history]
+    assert losses[-1] < losses[0] / 10, (losses[0], losses[-1])
+
+
+def test_lidar_bev_contract_seed_and_checkpoint(pool, tmp_path):
+    train = [_clip(pool, "scene-0001"), _clip(pool, "scene-0004")]
+    oracle = Oracle(pool)
+    planner = LidarBEVPlanner(epochs=2)
+    a = planner.fit(pool, train, oracle, seed=3)
+    assert oracle.revealed == set(train)
+    assert isinstance(a, FittedPlanner)
+    b = LidarBEVPlanner(epochs=2).fit(pool, train, Oracle(pool), seed=3)
+    for k, v in a.net.state_dict().items():
+        assert torch.equal(v, b.net.state_dict()[k]), k
+    clips = [_clip(pool, "scene-0003"), _clip(pool, "scene-0005")]
+    out = a.predict(pool, clips)
+    rows = pool.frame_rows(clips)
+    assert out.sample_token.tolist() == pool.frames["sample_token"].iloc[rows].tolist()
+    assert out.ego_plan.shape == (45, 3, 6, 2) and out.n_modes == 6
+    assert out.embedding is not None and out.embedding.shape[0] == 45
+    assert int(out.agent_offsets[-1]) > 0
+    np.testing.assert_allclose(out.agent_mode_prob.sum(1), 1.0, atol=1e-4)
+    assert ((out.agent_score >= a.config.score_min) & (out.agent_score <= 1)).all()
+    np.testing.assert_allclose(out.agent_traj.shape[1:], (6, 6, 2))
+    path = str(tmp_path / "ck.pt")
+    a.save(path)
+    c = LidarBEVPlanner().load(path)
+    out2 = c.predict(pool, clips)
+    np.testing.assert_array_equal(out.ego_plan, out2.ego_plan)
+    np.testing.assert_array_equal(out.agent_xy, out2.agent_xy)
+    save_outputs(str(tmp_path / "o.npz"), out2)
+    assert load_outputs(str(tmp_path / "o.npz")).n_frames == 45
+    with pytest.raises(CheckpointError, match="planner"):
+        get_planner("ego-mlp").load(path)
+
+
+def test_constant_velocity_is_exact_on_a_straight_road(pool):
+    cid = _clip(pool, "scene-0001")                       # 8 m/s straight, CAN speed
+    out = get_planner("constant-velocity").fit(pool, [], None, 0).predict(pool, [cid])
+    np.testing.assert_allclose(out.ego_plan[:33], np.repeat(pool.ego_fut[:33, None], 3, 1), atol=1e-3)
+    assert int(out.agent_offsets[-1]) == 0
+
+
+def test_ego_mlp_learns_and_reloads(pool, tmp_path):
+    train = [_clip(pool, n) for n in ("scene-0001", "scene-0002", "scene-0004")]
+    p = get_planner("ego-mlp", epochs=200)
+    f = p.fit(pool, train, Oracle(pool), seed=0)
+    out = f.predict(pool, train)
+    rows = pool.frame_rows(train)
+    cmd = pool.command_index[rows]
+    err = np.abs(out.ego_plan[np.arange(len(rows)), cmd] - pool.ego_fut[rows]).mean()
+    cv = get_planner("constant-velocity").fit(pool, [], None, 0).predict(pool, train)
+    err_cv = np.abs(cv.ego_plan[np.arange(len(rows)), cmd] - pool.ego_fut[rows]).mean()
+    assert err < err_cv
+    f.save(str(tmp_path / "m.pt"))
+    g = p.load(str(tmp_path / "m.pt"))
+    np.testing.assert_array_equal(g.predict(pool, train).ego_plan, out.ego_plan)
+
+
+def test_lidar_bev_on_a_split_pool_with_the_full_pools_oracle(pool):
+    """As the loop calls it: the train split as the pool, the Oracle over the full pool."""
+    train = pool.split("train")
+    oracle = Oracle(pool, free_splits=("val",))
+    fitted = LidarBEVPlanner(epochs=1).fit(train, train.clip_ids[::-1], oracle, seed=0)
+    assert oracle.cost == len(train)
+    val = pool.split("val")
+    assert fitted.predict(val, val.clip_ids).n_frames == len(val.frames)
