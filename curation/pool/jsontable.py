@@ -14,6 +14,7 @@ import mmap
 import os
 import re
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pyarrow as pa
@@ -87,10 +88,11 @@ def _chunks(path: str, chunk_bytes: int):
             if cut < 0:
                 cut = mm.find(b"}", pos + chunk_bytes, last + 1)
             yield view[pos:cut + 1]
-            if hasattr(mm, "madvise"):  # drop the pages read so far from this process's RSS
-                done = ((cut + 1) // mmap.PAGESIZE) * mmap.PAGESIZE
-                if done:
-                    mm.madvise(mmap.MADV_DONTNEED, 0, done)
+            # drop the pages before this chunk from the RSS (the consumer keeps at most this chunk
+            # and the next one in flight)
+            done = (pos // mmap.PAGESIZE) * mmap.PAGESIZE
+            if done and hasattr(mm, "madvise"):
+                mm.madvise(mmap.MADV_DONTNEED, 0, done)
             pos = cut + 1
         view.release()
     finally:
@@ -213,33 +215,41 @@ def read_columns(path: str, schema: pa.Schema, keep: Callable[[pa.Table], pa.Arr
         raise PoolError("table not found", path=path)
     opts = paj.ParseOptions(explicit_schema=schema, unexpected_field_behavior="ignore")
     ropts = paj.ReadOptions(block_size=1 << 24, use_threads=True)
+
+    def parse(raw: memoryview) -> pa.Table | None:
+        body = _lstrip_view(raw)
+        if not len(body):
+            return None
+        small = prefilter(body) if prefilter is not None else bytes(body)
+        if not small.strip(b" \t\r\n,"):
+            return None
+        try:
+            t = paj.read_json(io.BytesIO(_ndjson(small)), read_options=ropts, parse_options=opts)
+        except pa.ArrowInvalid:
+            if prefilter is None:
+                raise
+            t = paj.read_json(io.BytesIO(_ndjson(bytes(body))), read_options=ropts, parse_options=opts)
+        for name in schema.names:
+            col = t.column(name)
+            if col.null_count:
+                first = pc.index(pc.is_null(col), True).as_py()
+                tok = t.column("token")[first].as_py() if "token" in schema.names else f"#{first}"
+                raise PoolError("record lacks a required field", path=path, token=tok, field=name)
+        return t.filter(keep(t)) if keep is not None else t
+
     parts: list[pa.Table] = []
     try:
-        for raw in _chunks(path, chunk_bytes):
-            body = _lstrip_view(raw)
-            if not len(body):
-                continue
-            small = prefilter(body) if prefilter is not None else bytes(body)
-            if not small.strip(b" \t\r\n,"):
-                continue
-            try:
-                t = paj.read_json(io.BytesIO(_ndjson(small)), read_options=ropts, parse_options=opts)
-            except pa.ArrowInvalid:
-                if prefilter is None:
-                    raise
-                t = paj.read_json(io.BytesIO(_ndjson(bytes(body))), read_options=ropts, parse_options=opts)
-            del body, raw
-            for name in schema.names:
-                col = t.column(name)
-                if col.null_count:
-                    first = pc.index(pc.is_null(col), True).as_py()
-                    tok = t.column("token")[first].as_py() if "token" in schema.names else f"#{first}"
-                    raise PoolError("record lacks a required field", path=path, token=tok, field=name)
-            if keep is not None:
-                t = t.filter(keep(t))
-            parts.append(t)
+        # two chunks in flight: numpy and Arrow release the GIL, so the two cores share the work
+        with ThreadPoolExecutor(max_workers=2) as ex:
+            pending: list = []
+            for raw in _chunks(path, chunk_bytes):
+                pending.append(ex.submit(parse, raw))
+                if len(pending) == 2:
+                    parts.append(pending.pop(0).result())
+            parts.extend(f.result() for f in pending)
     except pa.ArrowInvalid as e:
         raise _explain(path, e) from None
+    parts = [t for t in parts if t is not None]
     if not parts:
         return schema.empty_table()
     return pa.concat_tables(parts)

@@ -29,17 +29,47 @@ def read_splits_file(path: str) -> dict[str, list[str]]:
     return data
 
 
-def official_splits(version: str) -> dict[str, list[str]] | None:
-    """The devkit's scene lists when ``nuscenes.utils.splits`` is importable, else None."""
+def _devkit_lists() -> dict[str, list[str]] | None:
+    """The scene-name lists of the installed devkit's ``nuscenes/utils/splits.py``, read from its
+    source: importing it would import the whole devkit (2-3 s, matplotlib, OpenCV, scikit-learn)."""
+    import ast
+    import importlib.util
     try:
-        from nuscenes.utils import splits as s  # type: ignore
-    except Exception:
+        spec = importlib.util.find_spec("nuscenes")
+    except (ImportError, ValueError):
+        return None
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    path = os.path.join(list(spec.submodule_search_locations)[0], "utils", "splits.py")
+    if not os.path.exists(path):
+        return None
+    lists: dict[str, list[str]] = {}
+    with open(path, encoding="utf-8") as f:
+        tree = ast.parse(f.read(), path)
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name):
+            try:
+                value = ast.literal_eval(node.value)
+            except (ValueError, SyntaxError, TypeError):
+                continue
+            if isinstance(value, list) and all(isinstance(v, str) for v in value):
+                lists[node.targets[0].id] = value
+    if "train_detect" in lists and "train_track" in lists:
+        lists["train"] = sorted(set(lists["train_detect"] + lists["train_track"]))
+    return lists if {"train", "val"} <= set(lists) else None
+
+
+def official_splits(version: str) -> dict[str, list[str]] | None:
+    """The devkit's official scene lists (``nuscenes.utils.splits``) when the devkit is installed,
+    else None: mini_train/mini_val for a mini version, test for a test version, else train/val."""
+    s = _devkit_lists()
+    if s is None:
         return None
     if "mini" in version:
-        return {"train": list(s.mini_train), "val": list(s.mini_val)}
+        return {"train": list(s.get("mini_train", [])), "val": list(s.get("mini_val", []))}
     if "test" in version:
-        return {"test": list(s.test)}
-    return {"train": list(s.train), "val": list(s.val)}
+        return {"test": list(s.get("test", []))}
+    return {"train": list(s["train"]), "val": list(s["val"])}
 
 
 def resolve(scene_names: np.ndarray, dataroot: str, version: str,
