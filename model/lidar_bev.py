@@ -220,6 +220,12 @@ class LidarBEVPlanner:
     def get_params(self) -> dict:
         return asdict(self.config)
 
+    def sensor_inputs(self, pool: Pool, clip_ids) -> np.ndarray:
+        """The planner's raw input for label-free baselines (VAAL, ActiveFT's encoder): the cached BEV
+        of every key frame of ``clip_ids``, (F, 8, H, W) uint8 in {0, 1} (its bit planes)."""
+        bev = load_bev(pool, list(clip_ids), self.config.bev, progress=False)
+        return ((bev[:, None] >> np.arange(8, dtype=np.uint8)[None, :, None, None]) & 1).astype(np.uint8)
+
     def fit(self, pool: Pool, labeled_ids, oracle, seed: int, epochs: int | None = None,
             progress: bool = False) -> FittedLidarBEV:
         cfg = self.config if epochs is None else LidarBEVConfig(**{**asdict(self.config), "epochs": int(epochs)})

@@ -253,3 +253,8 @@ def build_dataset(dataroot: str, version: str = VERSION, lidar: bool = True, see
             splits.setdefault(spec.split, []).append(spec.name)
     atomic_write_json(os.path.join(dataroot, version, "splits.json"), splits, indent=None)
     return truth
+
+
+def clip_of(pool, scene_name: str) -> str:
+    """The clip id (scene token) of a scene by name."""
+    return pool.clips.index[pool.clips["scene_name"] == scene_name][0]

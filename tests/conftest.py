@@ -18,3 +18,11 @@ def _isolated_home(tmp_path, monkeypatch):
     """Never touch the user's cache: the default pool lives under a per-test ACTIVEAD_HOME."""
     if not os.environ.get("ACTIVEAD_TEST_KEEP_HOME"):
         monkeypatch.setenv("ACTIVEAD_HOME", str(tmp_path / "activead-home"))
+
+
+@pytest.fixture(scope="module")
+def pool(dataset):
+    """The known-answer dataset as a Pool (modules may override this fixture)."""
+    from curation.pool import load_nuscenes
+    root, version, _ = dataset
+    return load_nuscenes(root, version)

@@ -12,6 +12,7 @@ import typer
 
 from curation.cli.app import app
 from curation.cli.common import DataRoot, Splits, TauC, Version, open_pool
+from curation.engine.cli import EngineOpt, RayAddressOpt
 from curation.errors import ActiveADError
 
 Strategy = Annotated[str, typer.Option("--strategy", help="random, ego-diversity, coreset, vaal, activeft, activead, "
@@ -23,8 +24,8 @@ Gamma = Annotated[float, typer.Option("--gamma", help="Ego-Diversity exponent γ
 Alpha = Annotated[float, typer.Option("--alpha", help="Weight of Soft Collision.")]
 Beta = Annotated[float, typer.Option("--beta", help="Weight of Agent Uncertainty.")]
 Resume = Annotated[bool, typer.Option("--resume", help="Continue a run in --out from its last finished round.")]
-EngineName = Annotated[str, typer.Option("--engine", help="local or ray (inference and scoring).")]
-RayAddress = Annotated[str | None, typer.Option("--ray-address", help="Address of a running Ray cluster.")]
+EngineName = EngineOpt
+RayAddress = RayAddressOpt
 
 
 def parse_schedule(text: str) -> tuple[float, ...]:
@@ -57,13 +58,11 @@ def sensor_inputs_of(planner):
 
 
 def make_engine(engine: str, ray_address: str | None):
+    """None for the in-process path, else an engine (``--ray-address`` implies ray)."""
     if engine == "local" and ray_address is None:
         return None
-    try:
-        from curation.engine import make_engine as mk
-    except ImportError as e:
-        raise ActiveADError(f"--engine {engine}: the engine module is not available ({e})") from None
-    return mk(engine, address=ray_address)
+    from curation.engine import engine_from_options
+    return engine_from_options(engine, ray_address)
 
 
 @app.command("loop")

@@ -11,6 +11,7 @@ import typer
 
 from curation.cli.app import app, manifest_app
 from curation.cli.common import DataRoot, Splits, Version, open_pool
+from curation.engine.cli import EngineOpt, RayAddressOpt
 from curation.errors import ActiveADError
 
 Out = Annotated[str, typer.Option("--out", help="File to write (atomically).")]
@@ -80,7 +81,8 @@ def predict(checkpoint: Annotated[str, typer.Option("--checkpoint", help="Checkp
             split: Annotated[str | None, typer.Option("--split", help="Predict the clips of this split (default: all).")] = None,
             planner: Annotated[str | None, typer.Option("--planner", help="Planner name (default: from the checkpoint).")] = None,
             dataroot: DataRoot = None, version: Version = None, splits: Splits = None,
-            progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True):
+            progress: Annotated[bool, typer.Option("--progress/--no-progress")] = True,
+            engine: EngineOpt = "local", ray_address: RayAddressOpt = None):
     """Write activead.outputs/v1 for every key frame of the split's clips."""
     from curation.outputs import save_outputs
     from curation.planner import get_planner
@@ -92,7 +94,12 @@ def predict(checkpoint: Annotated[str, typer.Option("--checkpoint", help="Checkp
     pool = open_pool(dataroot, version, splits).split(split)
     kw = {"progress": progress} if "progress" in inspect.signature(fitted.predict).parameters else {}
     t0 = time.perf_counter()
-    o = fitted.predict(pool, pool.clip_ids, **kw)
+    if engine == "local" and ray_address is None:
+        o = fitted.predict(pool, pool.clip_ids, **kw)
+    else:
+        from curation.engine import ModelRef, engine_from_options
+        with engine_from_options(engine, ray_address) as eng:
+            o = eng.predict(ModelRef(checkpoint, name), pool, pool.clip_ids)
     dt = time.perf_counter() - t0
     save_outputs(out, o)
     typer.echo(f"predicted {o.n_frames} key frames of {len(pool)} clips with {name} in {dt:.1f} s "

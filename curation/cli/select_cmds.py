@@ -10,6 +10,7 @@ import typer
 
 from curation.cli.app import app, manifest_app, select_app
 from curation.cli.common import DataRoot, Split, Splits, TauC, Version, open_pool
+from curation.engine.cli import EngineOpt, RayAddressOpt
 from curation.errors import SelectionError
 
 N = Annotated[int | None, typer.Option("--n", help="Number of clips to select.")]
@@ -119,7 +120,7 @@ def activead(outputs: Outputs = ..., n: N = None, fraction: Fraction = None, lab
              use: Annotated[str, typer.Option("--use", help="Criteria of the score, e.g. DE or DE,SC.")] = "DE,SC,AU",
              out: Out = ..., force: Force = False, allow_fewer: AllowFewer = False, tau_c: TauC = 4.0,
              dataroot: DataRoot = None, version: Version = None, splits: Splits = None, split: Split = None,
-             as_json: AsJson = False):
+             as_json: AsJson = False, engine: EngineOpt = "local", ray_address: RayAddressOpt = None):
     """ActiveAD: the top n unlabeled clips by L = DE + α·SC + β·AU from planner outputs."""
     from curation.outputs import load_outputs
     from curation.select import activead_selection
@@ -128,8 +129,14 @@ def activead(outputs: Outputs = ..., n: N = None, fraction: Fraction = None, lab
     pool = _pool(dataroot, version, splits, split, tau_c)
     lab, rnd = _labeled(pool, labeled, force)
     o = load_outputs(outputs)
-    sel = activead_selection(pool, o, _budget(pool, n, fraction), lab, alpha, beta, eps_a, delta_d,
-                             allow_fewer, crit)
+    if engine == "local" and ray_address is None:
+        sel = activead_selection(pool, o, _budget(pool, n, fraction), lab, alpha, beta, eps_a, delta_d,
+                                 allow_fewer, crit)
+    else:
+        from curation.engine import engine_from_options
+        with engine_from_options(engine, ray_address) as eng:
+            sel = eng.activead_selection(pool, o, _budget(pool, n, fraction), lab, alpha=alpha, beta=beta,
+                                         eps_a=eps_a, delta_d=delta_d, allow_fewer=allow_fewer, use=crit)
     _write(pool, sel, lab, rnd, out, outputs_path=outputs, as_json=as_json)
 
 
@@ -169,7 +176,8 @@ def activeft(outputs: Outputs = ..., n: N = None, fraction: Fraction = None, lab
 @app.command("score")
 def score(outputs: Outputs = ..., alpha: Alpha = 1.0, beta: Beta = 1.0, eps_a: EpsA = 0.5,
           delta_d: DeltaD = 3.0, labeled: Labeled = None, force: Force = False, dataroot: DataRoot = None,
-          version: Version = None, splits: Splits = None, split: Split = None, as_json: AsJson = False):
+          version: Version = None, splits: Splits = None, split: Split = None, as_json: AsJson = False,
+          engine: EngineOpt = "local", ray_address: RayAddressOpt = None):
     """Score the unlabeled clips by DE, SC, AU from planner outputs; print them by rank."""
     from curation.outputs import load_outputs
     from curation.select import clip_scores
@@ -177,7 +185,12 @@ def score(outputs: Outputs = ..., alpha: Alpha = 1.0, beta: Beta = 1.0, eps_a: E
 
     pool = _pool(dataroot, version, splits, split)
     lab, _ = _labeled(pool, labeled, force)
-    s = clip_scores(pool, load_outputs(outputs), candidate_ids(pool, lab), alpha, beta, eps_a, delta_d)
+    if engine == "local" and ray_address is None:
+        s = clip_scores(pool, load_outputs(outputs), candidate_ids(pool, lab), alpha, beta, eps_a, delta_d)
+    else:
+        from curation.engine import engine_from_options
+        with engine_from_options(engine, ray_address) as eng:
+            s = eng.score(pool, load_outputs(outputs), candidate_ids(pool, lab), alpha, beta, eps_a, delta_d)
     s = s.sort_values("rank")
     if as_json:
         recs = []

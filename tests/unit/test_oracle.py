@@ -5,18 +5,8 @@ import pytest
 
 from curation.errors import LabelAccessError, PoolError
 from curation.oracle import Oracle, class_of
-from curation.pool import load_nuscenes
 from curation.pool.rules import to_ego_frame
-
-
-@pytest.fixture(scope="module")
-def pool(dataset):
-    root, version, _ = dataset
-    return load_nuscenes(root, version)
-
-
-def _clip(pool, name):
-    return pool.clips.index[pool.clips["scene_name"] == name][0]
+from tests.builder import clip_of as _clip
 
 
 def test_guard_and_cost(pool):

@@ -7,19 +7,9 @@ import torch
 from curation.oracle import Oracle
 from curation.outputs import load_outputs, save_outputs
 from curation.planner import FittedPlanner, Planner, get_planner
-from curation.pool import load_nuscenes
 from model.common import CheckpointError
 from model.lidar_bev import LidarBEVPlanner
-
-
-@pytest.fixture(scope="module")
-def pool(dataset):
-    root, version, _ = dataset
-    return load_nuscenes(root, version)
-
-
-def _clip(pool, name):
-    return pool.clips.index[pool.clips["scene_name"] == name][0]
+from tests.builder import clip_of as _clip
 
 
 def test_registry_names():
