@@ -59,9 +59,12 @@ class _MLP(nn.Module):
 
     def forward(self, x):
         """x (B, 6) ego state -> (B, 3, 6, 2) plan: constant velocity plus a learned residual (m)."""
+        return self.plan(x, self.net[:-1](x))
+
+    def plan(self, x, feature):
         cv = (x[:, 0] * 10.0)[:, None, None] * torch.as_tensor(TIMES, dtype=x.dtype)[None, None, :]
         base = torch.stack([cv, torch.zeros_like(cv)], dim=-1).expand(-1, 3, -1, -1)
-        return base + self.net(x).view(-1, 3, 6, 2)
+        return base + self.net[-1](feature).view(-1, 3, 6, 2)
 
 
 @dataclass
@@ -82,8 +85,11 @@ class FittedEgoMLP:
     def predict(self, pool: Pool, clip_ids) -> PlannerOutputs:
         rows = pool.frame_rows(clip_ids)
         with torch.no_grad():
-            plan = self.net(torch.from_numpy(ego_state(pool, rows))).numpy()
-        return outputs_for_rows(pool, rows, plan)
+            x = torch.from_numpy(ego_state(pool, rows))
+            feature = self.net.net[:-1](x)  # the embedding: the feature before the planning head
+            plan = self.net.plan(x, feature).numpy()
+            embedding = feature.numpy()
+        return outputs_for_rows(pool, rows, plan, embedding=embedding)
 
     def save(self, path: str) -> None:
         save_checkpoint(path, self.name, asdict(self.config), self.net.state_dict())
