@@ -172,7 +172,8 @@ def bench(out: Annotated[str, typer.Option("--out", help="Benchmark folder (resu
         from curation.viz.charts import metric_budget_chart, save_png
         for m in ("L2_avg", "col_avg"):
             path = os.path.join(b.out, f"{m}_vs_budget.png")
-            save_png(metric_budget_chart(results[results.strategy.isin(B.TABLE2 + ("full",))], m), path)
+            sub = results[results.strategy.isin(B.TABLE2 + ("full",)) & (results.metric == m)]
+            save_png(metric_budget_chart(sub, m), path)
             charts.append(path)
     except ImportError:
         pass
