@@ -67,3 +67,32 @@ def test_futures_agree_with_devkit_poses(both):
                 p = inv.rotate(np.array(poses[j]["translation"]) - np.array(cur["translation"]))
                 np.testing.assert_allclose(pool.ego_fut[row, k], p[:2], atol=1e-6)
                 assert pool.ego_fut_mask[row, k] == (i + k + 1 < len(poses))
+
+
+def test_official_split_lists_match_the_devkit():
+    from nuscenes.utils import splits as s
+
+    from curation.pool.splits import official_splits
+    assert official_splits("v1.0-trainval") == {"train": list(s.train), "val": list(s.val)}
+    assert official_splits("v1.0-mini") == {"train": list(s.mini_train), "val": list(s.mini_val)}
+    assert official_splits("v1.0-test") == {"test": list(s.test)}
+
+
+def test_a_dataset_without_its_own_splits_uses_the_official_lists(dataset, tmp_path):
+    import os
+    import shutil
+    root, version, _ = dataset
+    dst = tmp_path / "ds"
+    shutil.copytree(os.path.join(root, version), dst / "v1.0-mini")
+    os.remove(dst / "v1.0-mini" / "splits.json")
+    pool = load_pool(str(dst), "v1.0-mini")
+    # none of the builder's scene names is in the official mini lists: no scene has a split
+    assert pool.clips["split"].isna().all()
+    scene = pool.clips.index[0]
+    import json
+    recs = json.load(open(dst / "v1.0-mini" / "scene.json"))
+    for r in recs:
+        if r["token"] == scene:
+            r["name"] = "scene-0061"  # in mini_train
+    json.dump(recs, open(dst / "v1.0-mini" / "scene.json", "w"))
+    assert load_pool(str(dst), "v1.0-mini").clips.loc[scene, "split"] == "train"
