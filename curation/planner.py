@@ -44,3 +44,22 @@ def get_planner(name: str, **kwargs) -> Planner:
         from curation.errors import ActiveADError
         raise ActiveADError(f"unknown planner '{name}' (registered: {', '.join(sorted(eps)) or 'none'})")
     return eps[name].load()(**kwargs)
+
+
+def checkpoint_planner(path: str) -> str | None:
+    """The ``planner`` field of a checkpoint file (read with ``weights_only=True``), None if absent.
+
+    Lets the CLI and the engines pick the planner of a checkpoint without importing ``model``."""
+    import os
+
+    import torch
+
+    from curation.errors import ActiveADError
+    if not os.path.exists(path):
+        raise ActiveADError(f"{path}: checkpoint not found")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise ActiveADError(f"{path}: not a readable checkpoint ({type(e).__name__})") from None
+    name = ck.get("planner") if isinstance(ck, dict) else None
+    return str(name) if name else None

@@ -103,7 +103,3 @@ def load_checkpoint(path: str, planner: str | None = None) -> tuple[str, dict, d
         raise CheckpointError(f"{path}: field 'config' is not JSON ({e})") from None
     return ck["planner"], config, ck.get("state", {})
 
-
-def checkpoint_planner(path: str) -> str:
-    """The planner name a checkpoint was written by."""
-    return load_checkpoint(path)[0]

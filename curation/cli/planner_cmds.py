@@ -13,6 +13,7 @@ from curation.cli.app import app, manifest_app
 from curation.cli.common import DataRoot, Splits, Version, open_pool
 from curation.engine.cli import EngineOpt, RayAddressOpt
 from curation.errors import ActiveADError
+from curation.planner import checkpoint_planner
 
 Out = Annotated[str, typer.Option("--out", help="File to write (atomically).")]
 
@@ -25,17 +26,6 @@ def _labeled_ids(path: str, pool) -> list[str]:
     if unknown:
         raise ActiveADError(f"{path}: {len(unknown)} labeled clip id(s) are not in this pool, first {unknown[0]}")
     return ids
-
-
-def _checkpoint_planner(path: str) -> str | None:
-    import torch
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise ActiveADError(f"{path}: checkpoint not found") from None
-    except Exception as e:
-        raise ActiveADError(f"{path}: not a readable checkpoint ({type(e).__name__})") from None
-    return ck.get("planner") if isinstance(ck, dict) else None
 
 
 @app.command("train")
@@ -87,7 +77,7 @@ def predict(checkpoint: Annotated[str, typer.Option("--checkpoint", help="Checkp
     from curation.outputs import save_outputs
     from curation.planner import get_planner
 
-    name = planner or _checkpoint_planner(checkpoint)
+    name = planner or checkpoint_planner(checkpoint)
     if not name:
         raise ActiveADError(f"{checkpoint}: no planner name recorded; pass --planner")
     fitted = get_planner(name).load(checkpoint)

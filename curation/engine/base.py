@@ -55,17 +55,15 @@ class ModelRef:
 
 def checkpoint_planner_name(path: str) -> str:
     """The ``planner`` field of an ``activead.checkpoint/v1`` file (read with weights_only)."""
-    import torch
-    if not os.path.exists(path):
-        raise EngineError(f"{path}: checkpoint not found")
+    from curation.errors import ActiveADError
+    from curation.planner import checkpoint_planner
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise EngineError(f"{path}: not a readable checkpoint ({type(e).__name__})") from None
-    name = ck.get("planner") if isinstance(ck, dict) else None
+        name = checkpoint_planner(path)
+    except ActiveADError as e:
+        raise EngineError(str(e)) from None
     if not name:
         raise EngineError(f"{path}: field 'planner' is missing; pass ModelRef(path, planner=NAME)")
-    return str(name)
+    return name
 
 
 def as_model(model):
