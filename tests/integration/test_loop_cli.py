@@ -80,3 +80,15 @@ def test_bench_quick_tables_are_complete_and_finite(root, tmp_path):
              "--version", VERSION, "--out", str(out))
     assert r2.returncode == 0 and "[bench]" not in r2.stdout
     assert pd.read_parquet(out / "results.parquet").equals(df)
+
+
+@pytest.mark.parametrize("args,message", [
+    (["curate", "--budget", "1.5", "--out", "x.json"], "--budget must be in (0, 1], got 1.5"),
+    (["bench", "--preset", "huge", "--out", "b"], "--preset must be one of quick, full, got 'huge'"),
+    (["loop", "--schedule", "0.1,abc", "--out", "r"], "--schedule must be comma-separated fractions"),
+])
+def test_bad_arguments_give_one_line(root, tmp_path, args, message):
+    args = [str(tmp_path / a) if a in ("x.json", "b", "r") else a for a in args]
+    r = cli(*args, "--dataroot", root, "--version", VERSION)
+    assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr
+    assert os.listdir(tmp_path) == []  # nothing written
