@@ -215,7 +215,9 @@ class ActiveLearningLoop:
             if last and not self.fit_last:  # curation: the final labeled set needs no training
                 fitted, metrics, unl_out = None, {}, None
             else:
-                fitted, metrics, unl_out = self._train_eval(k, labeled, need_outputs=not last)
+                # only the planning criteria and coreset read the planner's outputs on the train clips
+                uses_outputs = self.spec.query in ("activead", "coreset")
+                fitted, metrics, unl_out = self._train_eval(k, labeled, need_outputs=not last and uses_outputs)
             next_ids, scores, sel_params = [], None, {}
             if k + 1 < len(self.budgets):
                 sel = self._query(k, labeled, self.budgets[k + 1] - self.budgets[k], unl_out)
