@@ -46,10 +46,9 @@ def get_planner(name: str, **kwargs) -> Planner:
     return eps[name].load()(**kwargs)
 
 
-def checkpoint_planner(path: str) -> str | None:
-    """The ``planner`` field of a checkpoint file (read with ``weights_only=True``), None if absent.
-
-    Lets the CLI and the engines pick the planner of a checkpoint without importing ``model``."""
+def read_checkpoint(path: str) -> dict:
+    """A checkpoint file as a dict, read with ``torch.load(..., weights_only=True)``; a missing or
+    unreadable file raises an ActiveADError naming it."""
     import os
 
     import torch
@@ -60,6 +59,14 @@ def checkpoint_planner(path: str) -> str | None:
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise ActiveADError(f"{path}: not a readable checkpoint ({type(e).__name__})") from None
-    name = ck.get("planner") if isinstance(ck, dict) else None
+        raise ActiveADError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(ck, dict):
+        raise ActiveADError(f"{path}: not a checkpoint (a {type(ck).__name__}, not a dict)")
+    return ck
+
+
+def checkpoint_planner(path: str) -> str | None:
+    """The ``planner`` field of a checkpoint file, None if absent: lets the CLI and the engines pick
+    the planner of a checkpoint without importing ``model``."""
+    name = read_checkpoint(path).get("planner")
     return str(name) if name else None

@@ -11,6 +11,7 @@ import torch
 
 from curation.errors import ActiveADError
 from curation.outputs import PlannerOutputs
+from curation.planner import read_checkpoint
 from curation.pool import Pool
 from curation.pool.writer import atomic_write_bytes
 
@@ -87,13 +88,11 @@ def save_checkpoint(path: str, planner: str, config: dict, state: dict | None = 
 
 def load_checkpoint(path: str, planner: str | None = None) -> tuple[str, dict, dict]:
     """(planner name, config, state) read with ``weights_only=True``."""
-    if not os.path.exists(path):
-        raise CheckpointError(f"{path}: checkpoint not found")
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise CheckpointError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from None
-    if not isinstance(ck, dict) or ck.get("format") != "activead.checkpoint/v1":
+        ck = read_checkpoint(path)
+    except ActiveADError as e:
+        raise CheckpointError(str(e)) from None
+    if ck.get("format") != "activead.checkpoint/v1":
         raise CheckpointError(f"{path}: field 'format' is not 'activead.checkpoint/v1'")
     if planner is not None and ck.get("planner") != planner:
         raise CheckpointError(f"{path}: field 'planner' is '{ck.get('planner')}', expected '{planner}'")
