@@ -72,22 +72,15 @@ def test_truncated_large_table(copy):
         load_pool(root, version)
 
 
-def test_record_missing_a_field_small_table(copy):
+@pytest.mark.parametrize("name,index,field", [("scene", 2, "description"),             # read whole
+                                              ("sample_data", 7, "ego_pose_token")])  # streamed
+def test_record_missing_a_field(copy, name, index, field):
     root, version = copy
-    recs = edit(root, version, "scene", lambda r: r[2].pop("description"))
+    recs = edit(root, version, name, lambda r: r[index].pop(field))
     with pytest.raises(PoolError) as e:
         load_pool(root, version)
-    assert e.value.token == recs[2]["token"] and e.value.field == "description"
-    assert "scene.json" in str(e.value)
-
-
-def test_record_missing_a_field_large_table(copy):
-    root, version = copy
-    recs = edit(root, version, "sample_data", lambda r: r[7].pop("ego_pose_token"))
-    with pytest.raises(PoolError) as e:
-        load_pool(root, version)
-    assert e.value.token == recs[7]["token"] and e.value.field == "ego_pose_token"
-    assert "sample_data.json" in str(e.value)
+    assert e.value.token == recs[index]["token"] and e.value.field == field
+    assert f"{name}.json" in str(e.value)
 
 
 def test_dangling_ego_pose_token(copy):
