@@ -26,6 +26,7 @@ from curation.pool.writer import atomic_write_bytes
 
 TABLE2 = ("random", "coreset", "vaal", "activeft", "ego-diversity", "activead")
 TABLE3 = ("ego-diversity", "ed+de", "ed+de+sc", "ra+de+sc+au", "activead")
+ABLATIONS = ("ed+de", "ed+de+sc", "ra+de+sc+au")
 GAMMAS = (0.0, 0.5, 0.8, 1.0)
 METRICS = ("L2_1s", "L2_2s", "L2_3s", "L2_avg", "col_1s", "col_2s", "col_3s", "col_avg", "colrot_avg")
 
@@ -40,11 +41,19 @@ class Preset:
     max_val: int | None = None
     strategies: tuple[str, ...] = tuple(STRATEGIES)
     gammas: tuple[float, ...] = GAMMAS
+    short_budgets: tuple[float, ...] | None = None  # the ablations' budgets (None: all of ``budgets``)
+
+    def budgets_of(self, strategy: str) -> tuple[float, ...]:
+        """The budgets a strategy runs at: Table 3's ablations stop at ``short_budgets``."""
+        if self.short_budgets is not None and strategy in ABLATIONS:
+            return tuple(b for b in self.budgets if b in self.short_budgets)
+        return self.budgets
 
 
 PRESETS = {
     "quick": Preset(budgets=(0.1, 0.2, 0.3), seeds=(0,), planner_params={"epochs": 2}, max_train=120, max_val=30),
-    "full": Preset(budgets=(0.1, 0.2, 0.3, 0.4, 0.5), seeds=(0, 1, 2), planner_params={"epochs": 20}),
+    "full": Preset(budgets=(0.1, 0.2, 0.3, 0.4, 0.5), seeds=(0, 1, 2), planner_params={"epochs": 12},
+                   short_budgets=(0.1, 0.2, 0.3)),
 }
 
 
@@ -85,8 +94,17 @@ def sample_pool(pool: Pool, max_train: int | None, max_val: int | None, seed: in
 
 
 class Benchmark:
+    """Runs a preset's tasks (one loop per strategy and seed, the 100 % planner, the γ sweep).
+
+    ``jobs`` > 1 runs tasks in that many spawned processes (one torch thread each); the
+    ``planner_factory`` and ``sensor_inputs`` must then pickle (a module-level function or a
+    functools.partial, a bound method of a planner). The results do not depend on ``jobs``."""
+
     def __init__(self, pool: Pool, out_dir: str, preset: Preset, planner_factory, sensor_inputs=None,
-                 progress: bool = True, log=print):
+                 progress: bool = True, log=print, jobs: int = 1):
+        if jobs < 1:
+            raise ValueError(f"jobs must be >= 1, got {jobs}")
+        self.jobs = int(jobs)
         self.pool = sample_pool(pool, preset.max_train, preset.max_val)
         self.out, self.preset, self.make_planner = os.path.abspath(out_dir), preset, planner_factory
         self.sensor_inputs, self.progress, self.log = sensor_inputs, progress, log
@@ -122,60 +140,142 @@ class Benchmark:
         atomic_write_bytes(self.extra_path, json.dumps(self.extra, indent=1, sort_keys=True).encode())
 
     def cfg(self, strategy: str, seed: int, schedule=None, gamma: float = 0.5) -> LoopConfig:
-        return LoopConfig(strategy, schedule=tuple(schedule or self.preset.budgets), seed=seed, gamma=gamma,
-                          planner=self.preset.planner, planner_params=dict(self.preset.planner_params))
+        return LoopConfig(strategy, schedule=tuple(schedule or self.preset.budgets_of(strategy)), seed=seed,
+                          gamma=gamma, planner=self.preset.planner, planner_params=dict(self.preset.planner_params))
+
+    # ------------------------------------------------------------------ tasks
+    def tasks(self) -> list[tuple[int, str, object]]:
+        """What is still missing, in order: (seed, "loop", strategy), (seed, "full", None), (seed, "gamma", γ)."""
+        out = []
+        for seed in self.preset.seeds:
+            for s in self.preset.strategies:
+                if not all(self._have(s, seed, b) for b in self.preset.budgets_of(s)):
+                    out.append((seed, "loop", s))
+            if not self._have("full", seed, 1.0):
+                out.append((seed, "full", None))
+            for g in self.preset.gammas:
+                if not self._have(_gamma_name(g), seed, self.preset.budgets[0]):
+                    out.append((seed, "gamma", g))
+        return out
+
+    def execute(self, task) -> tuple[list[dict], dict]:
+        """Run one task here; returns its result rows and its additions to ``extra``."""
+        seed, kind, arg = task
+        if kind == "loop":
+            return self._loop(arg, seed)
+        if kind == "full":
+            return self._full(seed), {}
+        if kind == "gamma":
+            return self._gamma(arg, seed), {}
+        raise ValueError(f"unknown benchmark task {task!r}")
 
     def run(self) -> pd.DataFrame:
         t0 = time.perf_counter()
         for seed in self.preset.seeds:
-            for s in self.preset.strategies:
-                if all(self._have(s, seed, b) for b in self.preset.budgets):
-                    continue
-                self.log(f"[bench] seed {seed} strategy {s}")
-                res = run_loop(self.pool, self.make_planner(), self.cfg(s, seed),
-                               os.path.join(self.out, "runs", s, f"seed{seed}"), resume=True,
-                               cache_dir=self.cache, sensor_inputs=self.sensor_inputs, progress=self.progress)
-                rows = []
-                for b, r in zip(self.preset.budgets, res):
-                    rows += metric_rows(r.metrics, s, b, seed)
-                    if s == "activead" and r.scores is not None and r.round == 0:
-                        self.extra.setdefault("overlap", {})[str(seed)] = overlap(r.scores, len(r.next_ids))
-                self._add(rows)
-            self._full(seed)
-            self._gammas(seed)
+            self._allocations(seed)
+        todo = self.tasks()
+        if self.jobs == 1 or len(todo) <= 1:
+            for task in todo:
+                self._finish(task, *self._timed(task))
+        else:
+            self._run_parallel(todo)
         self.extra["wall_s"] = self.extra.get("wall_s", 0.0) + time.perf_counter() - t0
         self._save()
         return self.rows
 
-    def _full(self, seed: int) -> None:
-        if self._have("full", seed, 1.0):
-            return
+    def _timed(self, task):
+        self.log(f"[bench] start seed {task[0]} {task[1]} {'' if task[2] is None else task[2]}".rstrip())
+        t = time.perf_counter()
+        rows, extra = self.execute(task)
+        return rows, extra, time.perf_counter() - t
+
+    def _finish(self, task, rows, extra, seconds) -> None:
+        for key, val in extra.items():
+            self.extra.setdefault(key, {}).update(val)
+        name = f"seed{task[0]}/{task[1]}" + ("" if task[2] is None else f"/{task[2]}")
+        self.extra.setdefault("task_s", {})[name] = round(seconds, 1)
+        self.log(f"[bench] done  {name} in {seconds:.0f} s")
+        self._add(rows)
+
+    def _run_parallel(self, todo) -> None:
+        import multiprocessing as mp
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+        state = (self.pool, self.out, self.preset, self.make_planner, self.sensor_inputs)
+        with ProcessPoolExecutor(self.jobs, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                                 initargs=(state,)) as ex:
+            pending = {}
+            queue = list(todo)
+            while queue or pending:
+                while queue and len(pending) < self.jobs:
+                    task = queue.pop(0)
+                    self.log(f"[bench] start seed {task[0]} {task[1]} {'' if task[2] is None else task[2]}".rstrip())
+                    pending[ex.submit(_worker_task, task)] = task
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    task = pending.pop(fut)
+                    self._finish(task, *fut.result())  # a failed task raises here; finished rows are saved
+
+    def _loop(self, s: str, seed: int) -> tuple[list[dict], dict]:
+        res = run_loop(self.pool, self.make_planner(), self.cfg(s, seed),
+                       os.path.join(self.out, "runs", s, f"seed{seed}"), resume=True,
+                       cache_dir=self.cache, sensor_inputs=self.sensor_inputs, progress=self.progress)
+        rows, extra = [], {}
+        for b, r in zip(self.preset.budgets_of(s), res):
+            rows += metric_rows(r.metrics, s, b, seed)
+            if s == "activead" and r.scores is not None and r.round == 0:
+                extra = {"overlap": {str(seed): overlap(r.scores, len(r.next_ids))}}
+        return rows, extra
+
+    def _full(self, seed: int) -> list[dict]:
         from curation.metrics import evaluate
-        self.log(f"[bench] seed {seed} planner on 100% of the train split")
         train, val = self.pool.split("train"), self.pool.split("val")
         oracle = Oracle(self.pool, free_splits=("val",))
         ids = train.clip_ids
         oracle.reveal(ids)
         fitted = self.make_planner().fit(train, ids, oracle, seed=fit_seed(seed, 99))
         m = evaluate(val, fitted.predict(val, val.clip_ids), oracle.labels(val.clip_ids))
-        self._add(metric_rows(m, "full", 1.0, seed))
+        return metric_rows(m, "full", 1.0, seed)
 
-    def _gammas(self, seed: int) -> None:
+    def _allocations(self, seed: int) -> None:
+        """Table 4's allocation counts per γ (cheap: no training)."""
         from curation import select as S
-        b0 = self.preset.budgets[0]
+        n0 = budgets(len(self.pool.split("train")), (self.preset.budgets[0],))[0]
         train = self.pool.split("train")
-        n0 = budgets(len(train), (b0,))[0]
         for g in self.preset.gammas:
-            name = f"ed-gamma{g:g}"
             alloc = S.ego_diversity(train, n0, gamma=g, seed=seed).allocation
-            self.extra.setdefault("allocation", {})[name] = alloc.groupby("subset")["picked"].sum().to_dict()
-            if self._have(name, seed, b0):
-                continue
-            self.log(f"[bench] seed {seed} Ego-Diversity γ = {g:g} at {b0:.0%}")
-            res = run_loop(self.pool, self.make_planner(), self.cfg("ego-diversity", seed, (b0,), gamma=g),
-                           os.path.join(self.out, "runs", name, f"seed{seed}"), resume=True,
-                           cache_dir=self.cache, progress=self.progress)
-            self._add(metric_rows(res[0].metrics, name, b0, seed))
+            self.extra.setdefault("allocation", {})[_gamma_name(g)] = \
+                alloc.groupby("subset")["picked"].sum().to_dict()
+
+    def _gamma(self, g: float, seed: int) -> list[dict]:
+        b0 = self.preset.budgets[0]
+        name = _gamma_name(g)
+        res = run_loop(self.pool, self.make_planner(), self.cfg("ego-diversity", seed, (b0,), gamma=g),
+                       os.path.join(self.out, "runs", name, f"seed{seed}"), resume=True,
+                       cache_dir=self.cache, progress=self.progress)
+        return metric_rows(res[0].metrics, name, b0, seed)
+
+
+def _gamma_name(g: float) -> str:
+    return f"ed-gamma{g:g}"
+
+
+_WORKER: Benchmark | None = None
+
+
+def _init_worker(state) -> None:
+    global _WORKER
+    pool, out, preset, factory, sensor_inputs = state
+    b = Benchmark.__new__(Benchmark)  # no results file read: the parent owns results.parquet
+    b.pool, b.out, b.preset, b.make_planner, b.sensor_inputs = pool, out, preset, factory, sensor_inputs
+    b.cache, b.progress, b.log, b.jobs = os.path.join(out, "cache"), False, print, 1
+    _WORKER = b
+
+
+def _worker_task(task):
+    t = time.perf_counter()
+    rows, extra = _WORKER.execute(task)
+    return rows, extra, time.perf_counter() - t
 
 
 def overlap(scores: pd.DataFrame, n: int) -> dict:
@@ -251,7 +351,7 @@ def check_complete(results: pd.DataFrame, preset: Preset) -> list[str]:
     main = ["L2_avg", "col_avg", "L2_1s", "L2_3s"]
     for seed in preset.seeds:
         for s in preset.strategies:
-            for b in preset.budgets:
+            for b in preset.budgets_of(s):
                 for m in main:
                     v = results[(results.strategy == s) & (results.seed == seed) & np.isclose(results.budget, b)
                                 & (results.metric == m)].value

@@ -147,8 +147,11 @@ def bench(out: Annotated[str, typer.Option("--out", help="Benchmark folder (resu
           seeds: Annotated[str | None, typer.Option("--seeds", help="Comma-separated seeds (preset default if unset).")] = None,
           planner: Annotated[str | None, typer.Option("--planner", help="Planner (preset default if unset).")] = None,
           epochs: Epochs = None,
+          jobs: Annotated[int, typer.Option("--jobs", help="Tasks run at once, each in its own process with one torch thread.")] = 1,
+          report_only: Annotated[bool, typer.Option("--report-only", help="Rebuild REPORT.md and the charts from the results so far; train nothing.")] = False,
           dataroot: DataRoot = None, version: Version = None, splits: Splits = None):
     """Every strategy × budget × seed, the 100% planner, the γ sweep; writes results.parquet and REPORT.md."""
+    import functools
     from dataclasses import replace
 
     from curation import benchmark as B
@@ -164,9 +167,12 @@ def bench(out: Annotated[str, typer.Option("--out", help="Benchmark folder (resu
     pool = open_pool(dataroot, version, splits, None, 4.0)
     probe = make_planner(pr.planner, pr.planner_params.get("epochs"))
     t0 = time.perf_counter()
-    b = B.Benchmark(pool, out, pr, lambda: make_planner(pr.planner, pr.planner_params.get("epochs")),
-                    sensor_inputs=sensor_inputs_of(probe))
-    results = b.run()
+    if jobs < 1:
+        raise ActiveADError(f"--jobs must be >= 1, got {jobs}")
+    b = B.Benchmark(pool, out, pr, functools.partial(make_planner, pr.planner, pr.planner_params.get("epochs")),
+                    sensor_inputs=sensor_inputs_of(probe), jobs=jobs)
+    results = b.rows if report_only else b.run()
+    missing = B.check_complete(results, pr)
     charts = []
     try:
         from curation.viz.charts import metric_budget_chart, save_png
@@ -177,13 +183,19 @@ def bench(out: Annotated[str, typer.Option("--out", help="Benchmark folder (resu
             charts.append(path)
     except ImportError:
         pass
-    header = (f"preset `{preset}`, planner `{pr.planner}` {pr.planner_params}, seeds {list(pr.seeds)}, "
+    header = (f"preset `{preset}`, planner `{pr.planner}` {pr.planner_params}, seeds {list(pr.seeds)}, jobs {jobs}, "
               f"{len(b.pool.split('train'))} train / {len(b.pool.split('val'))} val clips of "
               f"`{pool.source.dataroot}` ({pool.source.version}); machine: {platform.node()} "
               f"({os.cpu_count()} CPUs, {platform.processor() or platform.machine()}); wall time this call "
-              f"{time.perf_counter() - t0:.0f} s, all calls {b.extra.get('wall_s', 0):.0f} s.")
-    report = B.write_report(b.out, results, b.extra, pr, header, charts)
-    missing = B.check_complete(results, pr)
-    typer.echo(f"results: {b.results_path}\nreport: {report}")
+              f"{time.perf_counter() - t0:.0f} s, all calls {b.extra.get('wall_s', 0):.0f} s; the tasks took "
+              f"{sum(b.extra.get('task_s', {}).values()) / 3600:.2f} worker-hours.")
     if missing:
+        done = sorted(b.extra.get("task_s", {}))
+        header += (f"\n\n**Partial**: {len(missing)} cells of the preset are missing (first: {missing[0]}). "
+                   f"Tasks finished: {len(done)}. Resume with the same command; rows here are not recomputed.")
+    report = B.write_report(b.out, results, b.extra, pr, header, charts)
+    typer.echo(f"results: {b.results_path}\nreport: {report}")
+    if missing and report_only:
+        typer.echo(f"the benchmark is incomplete: {len(missing)} missing or non-finite cells, first: {missing[0]}")
+    elif missing:
         raise ActiveADError(f"the benchmark is incomplete: {len(missing)} missing or non-finite cells, first: {missing[0]}")

@@ -13,7 +13,7 @@ import numpy as np
 
 from curation.errors import ActiveADError
 from curation.sim.conditions import SPLITS, plan_runs
-from curation.sim.town import LOCATIONS, Town, build_town, drivable_mask, lane_shapes, town_layout
+from curation.sim.town import LOCATIONS, Town, build_town, drivable_mask, lane_shapes
 
 T0_US = 1_700_000_000_000_000   # the first clip's first key frame, µs (fixed: no wall clock)
 CLIP_GAP_US = 60_000_000        # clips start 60 s apart
@@ -28,8 +28,9 @@ class SimError(ActiveADError):
 
 
 def _town(location_index: int, seed: int) -> Town:
-    streets, buildings, parked, extent = town_layout(location_index, seed)
-    return Town(LOCATIONS[location_index % len(LOCATIONS)], streets, buildings, parked, extent)
+    """The town of a location (its network built in a scratch folder that is then removed)."""
+    with tempfile.TemporaryDirectory(prefix="activead-town-") as tmp:
+        return build_town(location_index, tmp, seed)
 
 
 def _sim_task(plan, workdir: str, town_seed: int):
@@ -137,8 +138,8 @@ def _write_tables(out: str, version: str, plans, rendered, names, t0s, seed: int
     lanes_doc = {"format": LANES_FORMAT, "frame": "global metres, x east, y north", "locations": {}}
     with tempfile.TemporaryDirectory(prefix=".sim-net-", dir=out) as tmp:
         for li, loc in enumerate(LOCATIONS):
-            lanes = lane_shapes(build_town(li, os.path.join(tmp, loc), seed).net_file)
-            town = _town(li, seed)
+            town = build_town(li, os.path.join(tmp, loc), seed)
+            lanes = lane_shapes(town.net_file)
             lanes_doc["locations"][loc] = {"extent": list(town.extent), "lanes": lanes}
             w.add_map([logs[p.index] for p in plans if p.location_index == li] or [],
                       drivable_mask(lanes, town.extent, MAP_RESOLUTION))

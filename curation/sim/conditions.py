@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from curation.sim.town import LOCATIONS
+
 SPLITS = ("train", "val", "test")
 SPLIT_SHARES = (0.70, 0.15, 0.15)
 
@@ -79,6 +81,7 @@ def plan_runs(clips: int, seed: int = 0, max_clips_per_run: int = 90) -> list[Ru
     ``max_clips_per_run`` per run. Train, val and test never share a run (or its agents)."""
     if clips < 1:
         raise ValueError(f"clips must be >= 1, got {clips}")
+    n_towns = len(LOCATIONS)
     plans = []
     names = list(CONDITIONS)
     for split, n_split in zip(SPLITS, largest_remainder(clips, SPLIT_SHARES), strict=False):
@@ -88,5 +91,5 @@ def plan_runs(clips: int, seed: int = 0, max_clips_per_run: int = 90) -> list[Ru
             k = -(-n // max_clips_per_run)
             for part, m in enumerate(largest_remainder(n, [1.0] * k)):
                 idx = len(plans)
-                plans.append(RunPlan(idx, split, cond, idx % 2, derive_seed(seed, split, cond, part), m))
+                plans.append(RunPlan(idx, split, cond, idx % n_towns, derive_seed(seed, split, cond, part), m))
     return plans

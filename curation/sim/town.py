@@ -1,11 +1,18 @@
-"""The simulated town: a street grid with arterials, written as SUMO plain XML and built by netconvert.
+"""The simulated towns: street grids written as SUMO plain XML and built by netconvert, and random
+networks built by netgenerate.
 
 Geometry in global metres, x east, y north, origin at the map's lower-left corner (so that the
-devkit's map mask, 0.1 m per pixel with row 0 at the top, covers it). Streets run along x and y;
-every third street is an arterial with 3 lanes per direction, the next one has 2, minor streets 1.
-netconvert guesses traffic lights, sidewalks and pedestrian crossings. Buildings fill the blocks
-between the streets (set back behind the sidewalk), and parked cars stand in the setback of some
-minor streets; both are static and only the LiDAR and the annotations see them.
+devkit's map mask, 0.1 m per pixel with row 0 at the top, covers it).
+
+- Grid towns: streets run along x and y; every third street is an arterial with 3 lanes per
+  direction, the next one has 2, minor streets 1. Buildings fill the blocks between the streets.
+- Random towns (``netgenerate --rand``): junctions of degree 1-5 joined by straight roads at any
+  angle, 1-3 lanes per direction drawn per road, dead ends at the fringe. Buildings are axis-aligned
+  boxes on a jittered lattice, kept only where they stand clear of every lane and sidewalk.
+
+Both kinds get traffic lights, sidewalks and pedestrian crossings guessed by SUMO, buildings set back
+behind the sidewalk, and parked cars in the setback of some single-lane streets; buildings and parked
+cars are static and only the LiDAR and the annotations see them.
 
 This module imports neither libsumo nor pyarrow (it runs in the SUMO worker and in the writer).
 """
@@ -24,7 +31,8 @@ SIDEWALK_WIDTH = 2.0  # m
 SETBACK = 4.0         # m between the sidewalk and the building line
 MARGIN = 80.0         # m of empty map around the street grid; the fringe stubs end inside it
 STUB = 60.0           # m, length of the dead-end stubs at the grid border (trips start there)
-LOCATIONS = ("sim-grid-north", "sim-grid-south")
+LOCATIONS = ("sim-grid-north", "sim-grid-south", "sim-random-east")
+KINDS = ("grid", "grid", "random")  # the network kind of each location
 
 
 def sumo_home() -> str:
@@ -167,21 +175,185 @@ def write_plain_xml(streets: list[Street], extent, folder: str) -> tuple[str, st
     return nod, edg
 
 
-def build_town(location_index: int, folder: str, seed: int = 0) -> Town:
-    """Lay out a town and build its SUMO network ``folder/town.net.xml`` with netconvert."""
-    os.makedirs(folder, exist_ok=True)
-    streets, buildings, parked, extent = town_layout(location_index, seed)
-    nod, edg = write_plain_xml(streets, extent, folder)
-    net = os.path.join(folder, "town.net.xml")
-    cmd = [sumo_binary("netconvert"), "-n", nod, "-e", edg, "-o", net, "--offset.disable-normalization",
-           "--tls.guess", "--sidewalks.guess", "--crossings.guess", "--sidewalks.guess.min-speed", "5",
-           "--sidewalks.guess.max-speed", "14", "--no-turnarounds.tls", "--junctions.corner-detail", "5",
-           "--default.sidewalk-width", str(SIDEWALK_WIDTH), "--tls.default-type", "static",
-           "--no-warnings", "--seed", str(seed)]
+_NET_OPTS = ("--tls.guess", "--sidewalks.guess", "--crossings.guess", "--sidewalks.guess.min-speed", "5",
+             "--sidewalks.guess.max-speed", "14", "--no-turnarounds.tls", "--junctions.corner-detail", "5",
+             "--default.sidewalk-width", str(SIDEWALK_WIDTH), "--tls.default-type", "static",
+             "--no-warnings")
+
+
+def _run(cmd: list[str], what: str) -> None:
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
-        raise RuntimeError(f"netconvert failed: {res.stderr.strip()[-800:]}")
-    return Town(LOCATIONS[location_index % len(LOCATIONS)], streets, buildings, parked, extent, net)
+        raise RuntimeError(f"{what} failed: {res.stderr.strip()[-800:]}")
+
+
+def location_kind(location_index: int) -> str:
+    return KINDS[location_index % len(KINDS)]
+
+
+def build_town(location_index: int, folder: str, seed: int = 0) -> Town:
+    """Lay out a town and build its SUMO network ``folder/town.net.xml`` (deterministic by arguments)."""
+    os.makedirs(folder, exist_ok=True)
+    net = os.path.join(folder, "town.net.xml")
+    location = LOCATIONS[location_index % len(LOCATIONS)]
+    if location_kind(location_index) == "random":
+        extent = build_random_net(net, location_index, seed)
+        buildings, parked = random_town_layout(lane_geometry(net), extent, location_index, seed)
+        return Town(location, [], buildings, parked, extent, net)
+    streets, buildings, parked, extent = town_layout(location_index, seed)
+    nod, edg = write_plain_xml(streets, extent, folder)
+    _run([sumo_binary("netconvert"), "-n", nod, "-e", edg, "-o", net, "--offset.disable-normalization",
+          *_NET_OPTS, "--seed", str(seed)], "netconvert")
+    return Town(location, streets, buildings, parked, extent, net)
+
+
+# ------------------------------------------------------------------------------ random towns
+def _net_seed(location_index: int, seed: int) -> int:
+    return int(np.random.default_rng([seed, location_index, 11]).integers(1, 2**31 - 1))
+
+
+def build_random_net(net: str, location_index: int, seed: int) -> tuple[float, float]:
+    """A random network by netgenerate, shifted so that its boundary sits MARGIN inside the map.
+
+    Returns the map extent (x_max, y_max), m. Two passes: the first finds the raw boundary."""
+    import xml.etree.ElementTree as ET
+
+    base = [sumo_binary("netgenerate"), "--rand", "--rand.iterations", "80", "--rand.min-distance", "85",
+            "--rand.max-distance", "140", "--rand.min-angle", "50", "--rand.connectivity", "0.9",
+            "--rand.neighbor-dist1", "0", "--rand.neighbor-dist2", "1", "--rand.neighbor-dist3", "4",
+            "--rand.neighbor-dist4", "6", "--rand.neighbor-dist5", "1", "--rand.neighbor-dist6", "0",
+            "--random-lanenumber", "--default.lanenumber", "3", "--default.speed", "13.89",
+            "--default.lanewidth", str(LANE_WIDTH), "--offset.disable-normalization", *_NET_OPTS,
+            "--seed", str(_net_seed(location_index, seed))]
+
+    def boundary() -> list[float]:
+        loc = next(ET.parse(net).getroot().iter("location"))
+        return [float(v) for v in loc.get("convBoundary").split(",")]
+
+    _run([*base, "-o", net], "netgenerate")
+    x0, y0, _, _ = boundary()
+    _run([*base, "--offset.x", f"{MARGIN - x0:.2f}", "--offset.y", f"{MARGIN - y0:.2f}", "-o", net],
+         "netgenerate")
+    _, _, x1, y1 = boundary()
+    return (float(math.ceil(x1 + MARGIN)), float(math.ceil(y1 + MARGIN)))
+
+
+@dataclass
+class LaneGeometry:
+    """Lane centre lines of a network, resampled every ``step`` m.
+
+    points (N, 2) m; half_width (N,) m; vehicle (N,) bool (False: sidewalk); lane (N,) lane number;
+    single (N,) bool: the point lies on the only vehicle lane of a normal (not internal) edge;
+    heading (N,) rad along the lane; s (N,) m from the lane's start; length (N,) m of the lane."""
+
+    points: np.ndarray
+    half_width: np.ndarray
+    vehicle: np.ndarray
+    lane: np.ndarray
+    single: np.ndarray
+    heading: np.ndarray
+    s: np.ndarray
+    length: np.ndarray
+    outer: np.ndarray  # (N,) m: offset from this lane's centre to the outer edge of the edge's sidewalk
+
+
+def lane_geometry(net_file: str, step: float = 2.0) -> LaneGeometry:
+    """Every lane of ``net_file`` (internal ones included) resampled along its shape."""
+    import xml.etree.ElementTree as ET
+
+    cols: dict[str, list] = {k: [] for k in ("p", "hw", "veh", "lane", "single", "hd", "s", "len", "outer")}
+    n_lane = 0
+    for edge in ET.parse(net_file).getroot().iter("edge"):
+        if edge.get("function") in ("walkingarea", "crossing"):
+            continue
+        lanes = list(edge.iter("lane"))
+        veh = [ln.get("allow", "") != "pedestrian" for ln in lanes]
+        widths = [float(ln.get("width", LANE_WIDTH)) for ln in lanes]
+        single = edge.get("function") is None and sum(veh) == 1
+        for ln, is_veh, w in zip(lanes, veh, widths, strict=True):
+            xy = np.array([[float(v) for v in p.split(",")[:2]] for p in ln.get("shape", "").split()])
+            if len(xy) < 2:
+                continue
+            seg = np.diff(xy, axis=0)
+            seg_len = np.hypot(seg[:, 0], seg[:, 1])
+            cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+            total = float(cum[-1])
+            if total <= 0:
+                continue
+            s = np.linspace(0.0, total, max(2, int(math.ceil(total / step)) + 1))
+            k = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
+            t = ((s - cum[k]) / np.maximum(seg_len[k], 1e-9))[:, None]
+            pts = xy[k] + t * seg[k]
+            idx = lanes.index(ln)
+            outer = w / 2 + sum(widths[:idx])  # lane 0 is the rightmost (the sidewalk when there is one)
+            cols["p"].append(pts)
+            for key, val in (("hw", w / 2), ("veh", is_veh), ("lane", n_lane), ("single", single and is_veh),
+                             ("len", total), ("outer", outer)):
+                cols[key].append(np.full(len(s), val))
+            cols["hd"].append(np.arctan2(seg[k, 1], seg[k, 0]))
+            cols["s"].append(s)
+            n_lane += 1
+    cat = {k: np.concatenate(v) for k, v in cols.items()}
+    return LaneGeometry(cat["p"], cat["hw"], cat["veh"].astype(bool), cat["lane"].astype(np.int64),
+                        cat["single"].astype(bool), cat["hd"], cat["s"], cat["len"], cat["outer"])
+
+
+def _box_clearance(boxes: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(B, N) distance, m, from each axis-aligned box (cx, cy, lx, ly, ...) to each point (0 inside)."""
+    dx = np.maximum(np.abs(points[None, :, 0] - boxes[:, None, 0]) - boxes[:, None, 2] / 2, 0.0)
+    dy = np.maximum(np.abs(points[None, :, 1] - boxes[:, None, 1]) - boxes[:, None, 3] / 2, 0.0)
+    return np.hypot(dx, dy)
+
+
+def random_town_layout(geo: LaneGeometry, extent, location_index: int, seed: int):
+    """Buildings (B, 5) and parked cars (P, 4) of a random town, clear of every lane (pure)."""
+    rng = np.random.default_rng([seed, location_index, 13])
+    lo = geo.points.min(axis=0) - 30.0
+    hi = geo.points.max(axis=0) + 30.0
+    cell = 34.0
+    gx = np.arange(lo[0] + cell / 2, hi[0], cell)
+    gy = np.arange(lo[1] + cell / 2, hi[1], cell)
+    cx, cy = (a.ravel() for a in np.meshgrid(gx, gy, indexing="ij"))
+    m = len(cx)
+    cand = np.stack([cx + rng.uniform(-4, 4, m), cy + rng.uniform(-4, 4, m), rng.uniform(14, 30, m),
+                     rng.uniform(14, 30, m), rng.uniform(6.0, 24.0, m)], axis=1)
+    need = geo.half_width + SETBACK
+    keep = np.ones(m, dtype=bool)
+    near = np.zeros(m, dtype=bool)
+    for i in range(0, m, 128):  # (128, N) at a time
+        d = _box_clearance(cand[i:i + 128], geo.points)
+        keep[i:i + 128] = (d > need[None, :]).all(axis=1)
+        near[i:i + 128] = (d < 40.0).any(axis=1)  # no buildings far out in the fields
+    keep &= near & (rng.random(m) >= 0.15)  # some open lots
+    buildings = cand[keep]
+    # parked cars: beside the single-lane streets, beyond the sidewalk, away from the junctions
+    parked = []
+    veh = geo.points[geo.vehicle]
+    veh_hw = geo.half_width[geo.vehicle]
+    lane_ids = np.unique(geo.lane[geo.single])
+    for ln in lane_ids:
+        sel = np.flatnonzero(geo.lane == ln)
+        length = geo.length[sel[0]]
+        if length < 40.0:
+            continue
+        t = 12.0 + rng.uniform(0.0, 6.0)
+        while t < length - 12.0:
+            if rng.random() < 0.55:
+                j = sel[min(int(np.searchsorted(geo.s[sel], t)), len(sel) - 1)]
+                h = geo.heading[j]
+                off = geo.outer[j] + 1.2  # beyond the sidewalk's outer edge
+                p = geo.points[j] + off * np.array([math.sin(h), -math.cos(h)])  # to the right
+                clear = np.hypot(*(veh - p).T) - veh_hw
+                if clear.min() > 2.2:  # off every carriageway (its own lane's edge is ~3.2 m away)
+                    kind = int(rng.choice(3, p=(0.7, 0.2, 0.1)))
+                    parked.append((p[0], p[1], h, kind))  # facing the traffic's direction
+            t += rng.uniform(6.0, 9.0)
+    if parked:
+        pk = np.array(parked)
+        # and never inside a building
+        ok = (_box_clearance(buildings, pk[:, :2]) > 1.5).all(axis=0) if len(buildings) else np.ones(len(pk), bool)
+        parked = pk[ok]
+    return buildings, np.asarray(parked, dtype=np.float64).reshape(-1, 4)
 
 
 def lane_shapes(net_file: str) -> list[dict]:

@@ -80,6 +80,21 @@ def test_bench_quick_tables_are_complete_and_finite(root, tmp_path):
              "--version", VERSION, "--out", str(out))
     assert r2.returncode == 0 and "[bench]" not in r2.stdout
     assert pd.read_parquet(out / "results.parquet").equals(df)
+    # two worker processes give the very same results
+    r3 = cli("bench", "--preset", "quick", "--planner", "ego-mlp", "--epochs", "20", "--dataroot", root,
+             "--version", VERSION, "--out", str(tmp_path / "bench2"), "--jobs", "2")
+    assert r3.returncode == 0, r3.stderr[-3000:]
+    assert pd.read_parquet(tmp_path / "bench2" / "results.parquet").equals(df)
+    extra = json.loads((tmp_path / "bench2" / "extra.json").read_text())
+    assert set(extra["task_s"]) >= {"seed0/loop/activead", "seed0/full", "seed0/gamma/0.8"}
+    # --report-only trains nothing; on a partial folder it says what is missing
+    part = tmp_path / "partial"
+    part.mkdir()
+    df[df.strategy != "vaal"].to_parquet(part / "results.parquet", index=False)
+    r4 = cli("bench", "--preset", "quick", "--planner", "ego-mlp", "--dataroot", root, "--version", VERSION,
+             "--out", str(part), "--report-only")
+    assert r4.returncode == 0 and "[bench]" not in r4.stdout and "incomplete" in r4.stdout, r4.stderr[-2000:]
+    assert "**Partial**" in (part / "REPORT.md").read_text() and not (part / "runs").exists()
 
 
 @pytest.mark.parametrize("args,message", [

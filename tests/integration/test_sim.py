@@ -59,6 +59,7 @@ def test_layout_and_summary(built):
     assert {lg["token"] for lg in logs} <= covered
     for loc in {lg["location"] for lg in logs}:
         assert len(lanes["locations"][loc]["lanes"]) > 100
+    assert {"sim-grid-north", "sim-grid-south", "sim-random-east"} == {lg["location"] for lg in logs}
     assert s["bytes"] > 0 and s["annotations"] > 0
     r = s["rejected_windows"]
     assert r["valid"] >= CLIPS and r["windows"] >= r["valid"]

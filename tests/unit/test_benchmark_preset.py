@@ -1,0 +1,37 @@
+"""The full preset's budgets per strategy and the completeness check that follows them."""
+
+import itertools
+
+import pandas as pd
+
+from curation.benchmark import ABLATIONS, PRESETS, check_complete
+from curation.loop import STRATEGIES
+
+
+def _rows(preset, drop=()):
+    rows = []
+    for seed, s in itertools.product(preset.seeds, preset.strategies):
+        for b in preset.budgets_of(s):
+            for m in ("L2_avg", "col_avg", "L2_1s", "L2_3s"):
+                if (s, b, seed) not in drop:
+                    rows.append({"strategy": s, "budget": b, "seed": seed, "metric": m, "value": 0.5})
+    return pd.DataFrame(rows)
+
+
+def test_full_preset_runs_table2_to_50_percent_and_ablations_to_30():
+    full = PRESETS["full"]
+    assert full.seeds == (0, 1, 2) and full.budgets == (0.1, 0.2, 0.3, 0.4, 0.5)
+    for s in STRATEGIES:
+        expect = (0.1, 0.2, 0.3) if s in ABLATIONS else full.budgets
+        assert full.budgets_of(s) == expect, s
+    assert PRESETS["quick"].budgets_of("ed+de") == (0.1, 0.2, 0.3)
+
+
+def test_check_complete_follows_the_budgets_of_each_strategy():
+    full = PRESETS["full"]
+    assert check_complete(_rows(full), full) == []
+    missing = check_complete(_rows(full, drop={("random", 0.4, 1)}), full)
+    assert len(missing) == 4 and all(m.startswith("random budget 0.4 seed 1") for m in missing)
+    df = _rows(full)
+    df.loc[(df.strategy == "activead") & (df.metric == "L2_avg") & (df.seed == 2) & (df.budget == 0.5), "value"] = float("nan")
+    assert check_complete(df, full) == ["activead budget 0.5 seed 2 L2_avg: [nan]"]
