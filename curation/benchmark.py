@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from curation.errors import ActiveADError
 from curation.loop import STRATEGIES, LoopConfig, budgets, fit_seed, run_loop
 from curation.oracle import Oracle
 from curation.pool import Pool
@@ -103,7 +104,7 @@ class Benchmark:
     def __init__(self, pool: Pool, out_dir: str, preset: Preset, planner_factory, sensor_inputs=None,
                  progress: bool = True, log=print, jobs: int = 1):
         if jobs < 1:
-            raise ValueError(f"jobs must be >= 1, got {jobs}")
+            raise ActiveADError(f"--jobs must be >= 1, got {jobs}")
         self.jobs = int(jobs)
         self.pool = sample_pool(pool, preset.max_train, preset.max_val)
         self.out, self.preset, self.make_planner = os.path.abspath(out_dir), preset, planner_factory
@@ -176,6 +177,7 @@ class Benchmark:
         todo = self.tasks()
         if self.jobs == 1 or len(todo) <= 1:
             for task in todo:
+                self.log(f"[bench] start {_task_name(task)}")
                 self._finish(task, *self._timed(task))
         else:
             self._run_parallel(todo)
@@ -184,7 +186,7 @@ class Benchmark:
         return self.rows
 
     def _timed(self, task):
-        self.log(f"[bench] start seed {task[0]} {task[1]} {'' if task[2] is None else task[2]}".rstrip())
+        """execute() with its wall time: (rows, extra, seconds)."""
         t = time.perf_counter()
         rows, extra = self.execute(task)
         return rows, extra, time.perf_counter() - t
@@ -192,7 +194,7 @@ class Benchmark:
     def _finish(self, task, rows, extra, seconds) -> None:
         for key, val in extra.items():
             self.extra.setdefault(key, {}).update(val)
-        name = f"seed{task[0]}/{task[1]}" + ("" if task[2] is None else f"/{task[2]}")
+        name = _task_name(task)
         self.extra.setdefault("task_s", {})[name] = round(seconds, 1)
         self.log(f"[bench] done  {name} in {seconds:.0f} s")
         self._add(rows)
@@ -209,7 +211,7 @@ class Benchmark:
             while queue or pending:
                 while queue and len(pending) < self.jobs:
                     task = queue.pop(0)
-                    self.log(f"[bench] start seed {task[0]} {task[1]} {'' if task[2] is None else task[2]}".rstrip())
+                    self.log(f"[bench] start {_task_name(task)}")
                     pending[ex.submit(_worker_task, task)] = task
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in done:
@@ -240,8 +242,8 @@ class Benchmark:
     def _allocations(self, seed: int) -> None:
         """Table 4's allocation counts per γ (cheap: no training)."""
         from curation import select as S
-        n0 = budgets(len(self.pool.split("train")), (self.preset.budgets[0],))[0]
         train = self.pool.split("train")
+        n0 = budgets(len(train), (self.preset.budgets[0],))[0]
         for g in self.preset.gammas:
             alloc = S.ego_diversity(train, n0, gamma=g, seed=seed).allocation
             self.extra.setdefault("allocation", {})[_gamma_name(g)] = \
@@ -260,6 +262,12 @@ def _gamma_name(g: float) -> str:
     return f"ed-gamma{g:g}"
 
 
+def _task_name(task) -> str:
+    """'seed0/loop/random', 'seed0/full', 'seed0/gamma/0.8' (the keys of extra.json's task_s)."""
+    seed, kind, arg = task
+    return f"seed{seed}/{kind}" + ("" if arg is None else f"/{arg}")
+
+
 _WORKER: Benchmark | None = None
 
 
@@ -273,9 +281,7 @@ def _init_worker(state) -> None:
 
 
 def _worker_task(task):
-    t = time.perf_counter()
-    rows, extra = _WORKER.execute(task)
-    return rows, extra, time.perf_counter() - t
+    return _WORKER._timed(task)
 
 
 def overlap(scores: pd.DataFrame, n: int) -> dict:

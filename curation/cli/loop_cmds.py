@@ -167,8 +167,6 @@ def bench(out: Annotated[str, typer.Option("--out", help="Benchmark folder (resu
     pool = open_pool(dataroot, version, splits, None, 4.0)
     probe = make_planner(pr.planner, pr.planner_params.get("epochs"))
     t0 = time.perf_counter()
-    if jobs < 1:
-        raise ActiveADError(f"--jobs must be >= 1, got {jobs}")
     b = B.Benchmark(pool, out, pr, functools.partial(make_planner, pr.planner, pr.planner_params.get("epochs")),
                     sensor_inputs=sensor_inputs_of(probe), jobs=jobs)
     results = b.rows if report_only else b.run()
@@ -190,9 +188,8 @@ def bench(out: Annotated[str, typer.Option("--out", help="Benchmark folder (resu
               f"{time.perf_counter() - t0:.0f} s, all calls {b.extra.get('wall_s', 0):.0f} s; the tasks took "
               f"{sum(b.extra.get('task_s', {}).values()) / 3600:.2f} worker-hours.")
     if missing:
-        done = sorted(b.extra.get("task_s", {}))
         header += (f"\n\n**Partial**: {len(missing)} cells of the preset are missing (first: {missing[0]}). "
-                   f"Tasks finished: {len(done)}. Resume with the same command; rows here are not recomputed.")
+                   f"Tasks finished: {len(b.extra.get('task_s', {}))}. Resume with the same command; rows here are not recomputed.")
     report = B.write_report(b.out, results, b.extra, pr, header, charts)
     typer.echo(f"results: {b.results_path}\nreport: {report}")
     if missing and report_only:

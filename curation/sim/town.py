@@ -270,7 +270,7 @@ def lane_geometry(net_file: str, step: float = 2.0) -> LaneGeometry:
         veh = [ln.get("allow", "") != "pedestrian" for ln in lanes]
         widths = [float(ln.get("width", LANE_WIDTH)) for ln in lanes]
         single = edge.get("function") is None and sum(veh) == 1
-        for ln, is_veh, w in zip(lanes, veh, widths, strict=True):
+        for idx, (ln, is_veh, w) in enumerate(zip(lanes, veh, widths, strict=True)):
             xy = np.array([[float(v) for v in p.split(",")[:2]] for p in ln.get("shape", "").split()])
             if len(xy) < 2:
                 continue
@@ -284,7 +284,6 @@ def lane_geometry(net_file: str, step: float = 2.0) -> LaneGeometry:
             k = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
             t = ((s - cum[k]) / np.maximum(seg_len[k], 1e-9))[:, None]
             pts = xy[k] + t * seg[k]
-            idx = lanes.index(ln)
             outer = w / 2 + sum(widths[:idx])  # lane 0 is the rightmost (the sidewalk when there is one)
             cols["p"].append(pts)
             for key, val in (("hw", w / 2), ("veh", is_veh), ("lane", n_lane), ("single", single and is_veh),

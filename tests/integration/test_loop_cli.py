@@ -100,6 +100,7 @@ def test_bench_quick_tables_are_complete_and_finite(root, tmp_path):
 @pytest.mark.parametrize("args,message", [
     (["curate", "--budget", "1.5", "--out", "x.json"], "--budget must be in (0, 1], got 1.5"),
     (["bench", "--preset", "huge", "--out", "b"], "--preset must be one of quick, full, got 'huge'"),
+    (["bench", "--preset", "quick", "--jobs", "0", "--out", "b"], "--jobs must be >= 1, got 0"),
     (["loop", "--schedule", "0.1,abc", "--out", "r"], "--schedule must be comma-separated fractions"),
 ])
 def test_bad_arguments_give_one_line(root, tmp_path, args, message):
