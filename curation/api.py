@@ -54,6 +54,34 @@ def budget(pool: Pool, n: int | None = None, fraction: float | None = None) -> i
     return budget_from_fraction(len(pool), fraction) if fraction is not None else int(n)
 
 
+def cost_budget(unit: str = "clips", amount: float | None = None, n: int | None = None,
+                fraction: float | None = None, cost_csv: str | None = None, cost_constant: float | None = None,
+                box_score: float | None = None, fill: str | None = None):
+    """The budget of ``--budget-unit unit --budget amount`` (docs/DESIGN.md §11): for ``clips``, the clip
+    count (``amount``, else ``n``; ``fraction`` stays for :func:`budget`) as ``(n, None)``; for
+    frames, boxes or cost, ``(None, curation.cost.Budget)``. Mixing the two kinds is an error."""
+    from curation.cost import BOX_SCORE, DEFAULT_FILL, Budget, CostError, CostModel
+
+    if unit == "clips":
+        if cost_csv is not None or cost_constant is not None or fill is not None or box_score is not None:
+            raise CostError("--cost-csv, --cost-constant, --cost-fill and --box-score go with --budget-unit "
+                            "frames, boxes or cost, not clips")
+        if amount is None:
+            return n, None
+        if n is not None or fraction is not None:
+            raise SelectionError("give one of --n, --fraction and --budget")
+        if isinstance(amount, bool) or not float(amount).is_integer() or amount < 0:
+            raise SelectionError(f"--budget in clips must be a whole number >= 0, got {amount}")
+        return int(amount), None
+    if n is not None or fraction is not None:
+        raise SelectionError(f"--n and --fraction count clips; with --budget-unit {unit} give --budget")
+    if amount is None:
+        raise CostError(f"--budget-unit {unit} needs --budget (in {unit})")
+    model = CostModel(unit=unit, box_score=BOX_SCORE if box_score is None else box_score,
+                      constant=cost_constant, csv=cost_csv)
+    return None, Budget(float(amount), model, fill or DEFAULT_FILL)
+
+
 def previous_round(pool: Pool, manifest_path: str | None, force: bool = False) -> tuple[list[str], int]:
     """(labeled ids, this round's number) from the previous round's manifest; a manifest made on
     another pool is refused unless ``force`` (then its ids not in the pool are dropped)."""
@@ -72,10 +100,12 @@ def strategy_params(strategy: str, values: dict | None = None) -> strategies.Par
 
 def select(pool: Pool, strategy: str, n: int, labeled=(), params: dict | strategies.Params | None = None,
            seed: int = 0, outputs=None, sensors: Callable | None = None, engine=None, allow_fewer: bool = False,
-           review: str | None = None, force: bool = False, step: str = "query"):
+           review: str | None = None, force: bool = False, step: str = "query", cost=None):
     """Run a registered strategy's ``step`` on ``pool``: ``n`` clips among the unlabeled ones. With
     ``review`` (an activead.review/v1 path) rejected clips are never picked and approved ones come first
-    and count in ``n``. Returns the Selection (its ``strategy`` is the canonical name)."""
+    and count in ``n``. With ``cost`` (a :class:`curation.cost.Budget` in frames, boxes or cost) the
+    selection fills that budget instead and ``n`` is ignored. Returns the Selection (its ``strategy``
+    is the canonical name)."""
     strat = strategies.get(strategy)
     p = params if isinstance(params, strategies.Params) else strat.params.from_dict(dict(params or {}))
     query = step == "query"  # the needs are the query step's (an init step checks its own inputs)
@@ -86,6 +116,12 @@ def select(pool: Pool, strategy: str, n: int, labeled=(), params: dict | strateg
                              f"or give --outputs with an `embedding` key where it accepts one")
     inputs = strategies.Inputs(outputs=outputs, sensors=sensors, engine=engine, allow_fewer=allow_fewer)
     labeled = list(labeled)
+    if cost is not None:
+        if review is not None:
+            raise SelectionError(f"--review takes a budget in clips, not in {cost.unit}")
+        from curation.cost import select_within_budget
+
+        return select_within_budget(strat, step, pool, cost, labeled, p, seed, inputs)
 
     def run(exclude, k):
         return strat.select(step, pool, k, [*labeled, *exclude], p, seed, inputs)
@@ -116,16 +152,17 @@ def write_selection(path: str, pool: Pool, selection, labeled=(), round: int = 0
 def select_and_write(pool: Pool, strategy: str, out: str, n: int | None = None, fraction: float | None = None,
                      labeled_manifest: str | None = None, params: dict | None = None, seed: int = 0,
                      outputs_path: str | None = None, engine=None, allow_fewer: bool = False,
-                     review: str | None = None, force: bool = False):
+                     review: str | None = None, force: bool = False, cost=None):
     """``activead select``: budget, the previous round, the strategy's query step, the manifest.
-    Returns (Selection, Manifest, labeled ids)."""
+    ``cost``: a :class:`curation.cost.Budget` in frames, boxes or cost instead of ``n``/``fraction``
+    (see :func:`cost_budget`). Returns (Selection, Manifest, labeled ids)."""
     from curation.outputs import load_outputs
 
     labeled, rnd = previous_round(pool, labeled_manifest, force)
-    k = budget(pool, n, fraction)
+    k = budget(pool, n, fraction) if cost is None else None
     outputs = load_outputs(outputs_path) if outputs_path else None
     sel = select(pool, strategy, k, labeled, params, seed, outputs=outputs, engine=engine,
-                 allow_fewer=allow_fewer, review=review, force=force)
+                 allow_fewer=allow_fewer, review=review, force=force, cost=cost)
     m = write_selection(out, pool, sel, labeled, rnd, outputs_path=outputs_path, review_path=review, budget=k,
                         previous_path=labeled_manifest)
     return sel, m, labeled

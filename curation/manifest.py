@@ -36,7 +36,9 @@ class Manifest:
     to the manifest's folder; ``previous``: the --labeled manifest this round continues ({"path",
     "sha256"}) or None; ``parts``: for a whole loop's manifest (``strategy`` "loop:<name>"), the
     round manifests it is made of, in order; ``allocation``: Ego-Diversity's table as records, or None; ``step``:
-    the strategy's "init" (round 0) or "query" function (docs/DESIGN.md §9)."""
+    the strategy's "init" (round 0) or "query" function (docs/DESIGN.md §9); ``cost``: for a budget
+    in frames, boxes or cost (docs/DESIGN.md §11), {"unit", "budget", "fill", "model", "total"}, and
+    then each selected record has its estimated ``cost``; None (and absent from the JSON) for clips."""
 
     pool_source: dict
     pool_fingerprint: str
@@ -55,6 +57,7 @@ class Manifest:
     embeddings: dict | None = None
     previous: dict | None = None
     parts: list[dict] | None = None
+    cost: dict | None = None
     tool_version: str = curation.__version__
     schema: str = SCHEMA
 
@@ -70,6 +73,8 @@ class Manifest:
 
     def to_dict(self) -> dict:
         d = asdict(self)
+        if d["cost"] is None:  # budgets in clips keep today's bytes
+            del d["cost"]
         return {"schema": d.pop("schema"), "tool_version": d.pop("tool_version"),
                 "pool": {"source": d.pop("pool_source"), "fingerprint": d.pop("pool_fingerprint"),
                          "tau_c": d.pop("pool_tau_c")}, **d}
@@ -127,6 +132,11 @@ def manifest_from_selection(pool, selection, labeled=(), round: int = 0, budget:
     if selection.allocation is not None:
         allocation = [{k: _num(v) for k, v in r.items()} for r in selection.allocation.to_dict("records")]
     seed = selection.params.get("seed")
+    cost = None
+    if getattr(selection, "cost", None) is not None:
+        cost = {k: v for k, v in selection.cost.items() if k != "per_clip"}
+        for rec, c in zip(selected, selection.cost["per_clip"], strict=True):
+            rec["cost"] = c
     return Manifest(pool_source=pool.source.to_dict(), pool_fingerprint=pool.fingerprint,
                     strategy=selection.strategy, params=json.loads(json.dumps(selection.params)),
                     selected=selected, labeled=[str(x) for x in labeled],
@@ -136,7 +146,8 @@ def manifest_from_selection(pool, selection, labeled=(), round: int = 0, budget:
                     review=None if review_path is None else
                     {"path": os.path.abspath(review_path), "sha256": file_sha256(review_path)},
                     step=step, embeddings=embeddings,
-                    previous=None if previous_path is None else file_record(previous_path))
+                    previous=None if previous_path is None else file_record(previous_path),
+                    cost=json.loads(json.dumps(cost)) if cost is not None else None)
 
 
 # --------------------------------------------------------------------------- IO
@@ -173,11 +184,12 @@ def manifest_csv(manifest: Manifest) -> bytes:
     text cells escaped by :func:`csv_cell`)."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(CSV_COLUMNS)
+    costed = manifest.cost is not None  # a budget in frames, boxes or cost adds its column
+    w.writerow((*CSV_COLUMNS, "cost") if costed else CSV_COLUMNS)
     for r in manifest.selected:
         s = r["scores"] or {}
         cells = [r["rank"], r["id"], r["scene_name"], r["subset"], r["category"], r["avg_speed"],
-                 *[s.get(k) for k in SCORE_KEYS[:-1]], s.get("rank")]
+                 *[s.get(k) for k in SCORE_KEYS[:-1]], s.get("rank"), *([r.get("cost")] if costed else [])]
         w.writerow([csv_cell(v) for v in cells])
     return buf.getvalue().encode()
 
@@ -276,15 +288,38 @@ def manifest_from_dict(d, path: str = "<manifest>") -> Manifest:
         for i, rec in enumerate(parts):
             _need(rec, "path", str, path, f"parts[{i}].")
             _need(rec, "sha256", str, path, f"parts[{i}].")
+    cost = d.get("cost")
+    if cost is not None:
+        _check_cost(cost, selected, path)
     step = d.get("step", "query")
     if step not in ("init", "query"):
         raise ManifestError(f"{path}: field 'step' is {json.dumps(step)[:40]}, expected \"init\" or \"query\"")
     return Manifest(pool_source=src, pool_fingerprint=fp, strategy=strategy, params=params,
                     selected=selected, labeled=labeled, seed=seed, round=rnd, budget=budget,
                     pool_tau_c=float(tau_c), outputs=outputs, allocation=alloc, review=d.get("review"), step=step,
-                    embeddings=d.get("embeddings"), previous=d.get("previous"), parts=parts,
+                    embeddings=d.get("embeddings"), previous=d.get("previous"), parts=parts, cost=cost,
                     tool_version=tool,
                     schema=schema)
+
+
+def _check_cost(cost, selected: list, path: str) -> None:
+    """The ``cost`` block of a budget in frames, boxes or cost, and each selected clip's ``cost``."""
+    from curation.cost import UNITS
+
+    if not isinstance(cost, dict):
+        raise ManifestError(f"{path}: field 'cost': expected an object or null")
+    unit = _need(cost, "unit", str, path, "cost.")
+    if unit not in UNITS:
+        raise ManifestError(f"{path}: field 'cost.unit' is {json.dumps(unit)[:40]}, expected one of {', '.join(UNITS)}")
+    _need(cost, "budget", (int, float), path, "cost.")
+    _need(cost, "total", (int, float), path, "cost.")
+    _need(cost, "fill", str, path, "cost.")
+    model = _need(cost, "model", dict, path, "cost.")
+    if model.get("csv") is not None:
+        _need(model["csv"], "path", str, path, "cost.model.csv.")
+        _need(model["csv"], "sha256", str, path, "cost.model.csv.")
+    for i, r in enumerate(selected):
+        _need(r, "cost", (int, float), path, f"selected[{i}].")
 
 
 def read_manifest(path: str) -> Manifest:
@@ -371,6 +406,14 @@ def rerun(manifest: Manifest, pool=None, base_dir: str | None = None):
         raise ManifestError(f"strategy {strat.name} needs sensor inputs, which a manifest does not carry "
                             f"(field 'embeddings' is null)")
     seed = manifest.seed if manifest.seed is not None else 0
+    if manifest.cost is not None:  # a budget in frames, boxes or cost: the costs are estimated again
+        from curation.cost import Budget, select_within_budget
+
+        try:
+            b = Budget.from_record(manifest.cost)
+        except SelectionError as e:
+            raise ManifestError(f"field 'cost': {e}") from None
+        return pool, select_within_budget(strat, manifest.step, pool, b, manifest.labeled, params, seed, inputs)
 
     def run(exclude, k):
         return strat.select(manifest.step, pool, k, [*manifest.labeled, *exclude], params, seed, inputs)
@@ -427,8 +470,9 @@ def verify_manifest(manifest: Manifest, pool=None, path: str | None = None) -> t
     if pool.fingerprint != manifest.pool_fingerprint:
         return False, (f"pool fingerprint differs: manifest {manifest.pool_fingerprint[:12]}…, "
                        f"pool {pool.fingerprint[:12]}…")
+    cost_csv = ((manifest.cost or {}).get("model") or {}).get("csv")
     for what, rec in (("outputs", manifest.outputs), ("embeddings", manifest.embeddings),
-                      ("review", manifest.review), ("previous", manifest.previous)):
+                      ("review", manifest.review), ("previous", manifest.previous), ("cost.model.csv", cost_csv)):
         if rec is None:
             continue
         f = _file(rec, base_dir)

@@ -35,6 +35,13 @@ Beta = Annotated[float, typer.Option("--beta", help="Weight β of the agent-unce
 EpsA = Annotated[float, typer.Option("--eps-a", help="Agent score threshold εa.")]
 DeltaD = Annotated[float, typer.Option("--delta-d", help="Distance offset δd (m) of agent uncertainty.")]
 
+BudgetUnit = Annotated[str, typer.Option("--budget-unit", help="Unit of --budget: clips, frames (key frames), boxes (the planner's detections, from --outputs) or cost (--cost-csv or --cost-constant).")]
+BudgetOpt = Annotated[float | None, typer.Option("--budget", help="Budget in --budget-unit (instead of --n/--fraction); the selection fills it without exceeding it.")]
+CostCsv = Annotated[str | None, typer.Option("--cost-csv", help="CSV of clip_id,cost: each clip's cost, for --budget-unit cost.")]
+CostConstant = Annotated[float | None, typer.Option("--cost-constant", help="The same cost for every clip, for --budget-unit cost.")]
+BoxScore = Annotated[float | None, typer.Option("--box-score", help="Detections from this score up count as boxes (--budget-unit boxes; default 0.5).")]
+CostFill = Annotated[str | None, typer.Option("--cost-fill", help="How the planning criteria fill a cost budget: ratio (score per unit cost, the default) or score (by score, skipping clips that do not fit).")]
+
 SCORE_FIELDS = ("clip_id", "DE", "SC", "AU", "DE_norm", "SC_norm", "AU_norm", "score", "rank")
 
 
@@ -56,6 +63,10 @@ def _print_selection(pool, sel, m, labeled, out, as_json):
         return
     typer.echo(f"{m.strategy}: selected {len(m.selected)} of {len(pool) - len(labeled)} unlabeled clips "
                f"(round {m.round}) -> {out}")
+    if m.cost is not None:
+        c = m.cost
+        typer.echo(f"estimated cost {c['total']:g} of the budget {c['budget']:g} {c['unit']}"
+                   + (f" (fill: {c['fill']})" if sel.scores is not None else ""))
     if sel.allocation is not None:
         t = sel.allocation
         typer.echo(f"{'subset':<7}{'cat':<5}{'avail':>7}{'P':>8}{'quota':>7}{'picked':>8}")
@@ -87,7 +98,9 @@ def _select_command(strat: strategies.Strategy):
               ("outputs", Outputs if needs_outputs else OutputsOpt, ... if needs_outputs else None),
               ("force", Force, False), ("allow_fewer", AllowFewer, False), ("review", ReviewOpt, None),
               ("tau_c", TauC, DEFAULT_TAU_C), ("dataroot", DataRoot, None), ("version", Version, None),
-              ("splits", Splits, None), ("split", Split, None), ("as_json", AsJson, False)]
+              ("splits", Splits, None), ("split", Split, None), ("as_json", AsJson, False),
+              ("budget_unit", BudgetUnit, "clips"), ("budget", BudgetOpt, None), ("cost_csv", CostCsv, None),
+              ("cost_constant", CostConstant, None), ("box_score", BoxScore, None), ("cost_fill", CostFill, None)]
     if strat.runs_on_engine:
         common += [("engine", EngineOpt, "local"), ("ray_address", RayAddressOpt, None)]
     params = [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, annotation=ann, default=d)
@@ -111,18 +124,20 @@ def _run_select(strat: strategies.Strategy, param_names: list[str], kw: dict) ->
 
     pool = _pool(kw["dataroot"], kw["version"], kw["splits"], kw["split"], kw["tau_c"])
     values = {k: kw[k] for k in param_names}
+    n, cost = api.cost_budget(kw["budget_unit"], kw["budget"], kw["n"], kw["fraction"], kw["cost_csv"],
+                              kw["cost_constant"], kw["box_score"], kw["cost_fill"])
     engine_name, address = kw.get("engine", "local"), kw.get("ray_address")
     if engine_name == "local" and address is None:
-        sel, m, lab = api.select_and_write(pool, strat.name, kw["out"], kw["n"], kw["fraction"], kw["labeled"],
+        sel, m, lab = api.select_and_write(pool, strat.name, kw["out"], n, kw["fraction"], kw["labeled"],
                                            values, kw["seed"], kw["outputs"], allow_fewer=kw["allow_fewer"],
-                                           review=kw["review"], force=kw["force"])
+                                           review=kw["review"], force=kw["force"], cost=cost)
     else:
         from curation.engine import engine_from_options
         with engine_from_options(engine_name, address) as eng:
-            sel, m, lab = api.select_and_write(pool, strat.name, kw["out"], kw["n"], kw["fraction"],
+            sel, m, lab = api.select_and_write(pool, strat.name, kw["out"], n, kw["fraction"],
                                                kw["labeled"], values, kw["seed"], kw["outputs"], engine=eng,
                                                allow_fewer=kw["allow_fewer"], review=kw["review"],
-                                               force=kw["force"])
+                                               force=kw["force"], cost=cost)
     _print_selection(pool, sel, m, lab, kw["out"], kw["as_json"])
 
 

@@ -163,6 +163,34 @@ class _Rows:
         return self.index.take(self.rows[i])
 
 
+def _leaves(clips: pd.DataFrame, keep: np.ndarray | None):
+    """The (subset, category) leaves of the kept rows: (rows (n,) int64 into ``clips``, combo (n,)
+    int64 leaf key, counts Series by (subset, category), key -> table row function)."""
+    s_code, s_uni = pd.factorize(clips["subset"])
+    c_code, c_uni = pd.factorize(clips["category"])
+    if (s_code < 0).any() or (c_code < 0).any():
+        bad = clips.index[(s_code < 0) | (c_code < 0)][0]
+        raise SelectionError(f"clip {bad} has no subset or category")
+    rows = np.flatnonzero(keep) if keep is not None else np.arange(len(clips))
+    if keep is not None:
+        s_code, c_code = s_code[rows], c_code[rows]
+    n_c = max(len(c_uni), 1)
+    combo = s_code.astype(np.int64) * n_c + c_code
+    cnt = np.bincount(combo, minlength=len(s_uni) * n_c)
+    nz = np.flatnonzero(cnt)
+    counts = pd.Series(cnt[nz], index=pd.MultiIndex.from_arrays(
+        [np.asarray(s_uni)[nz // n_c], np.asarray(c_uni)[nz % n_c]]))
+
+    def codes_of(table: pd.DataFrame) -> np.ndarray:
+        lut = np.full(len(s_uni) * n_c, -1, dtype=np.int64)
+        t_combo = (pd.Index(s_uni).get_indexer(table["subset"]) * n_c
+                   + pd.Index(c_uni).get_indexer(table["category"]))
+        lut[t_combo] = np.arange(len(table))
+        return lut[combo]
+
+    return rows, combo, counts, codes_of
+
+
 def diversity_pick(clips: pd.DataFrame, n: int, gamma: float, keep: np.ndarray | None = None
                    ) -> tuple[list[str], pd.DataFrame]:
     """Ego-Diversity over clips (index clip_id; columns subset, category, avg_speed), only the rows
@@ -170,28 +198,49 @@ def diversity_pick(clips: pd.DataFrame, n: int, gamma: float, keep: np.ndarray |
 
     Returns (ids in selection order, allocation table with ``picked`` filled in).
     """
-    s_code, s_uni = pd.factorize(clips["subset"])
-    c_code, c_uni = pd.factorize(clips["category"])
-    if (s_code < 0).any() or (c_code < 0).any():
-        bad = clips.index[(s_code < 0) | (c_code < 0)][0]
-        raise SelectionError(f"clip {bad} has no subset or category")
-    speed = clips["avg_speed"].to_numpy(np.float64)
-    rows = np.flatnonzero(keep) if keep is not None else np.arange(len(clips))
-    if keep is not None:
-        s_code, c_code, speed = s_code[rows], c_code[rows], speed[rows]
-    n_c = max(len(c_uni), 1)
-    combo = s_code.astype(np.int64) * n_c + c_code
-    cnt = np.bincount(combo, minlength=len(s_uni) * n_c)
-    nz = np.flatnonzero(cnt)
-    counts = pd.Series(cnt[nz], index=pd.MultiIndex.from_arrays(
-        [np.asarray(s_uni)[nz // n_c], np.asarray(c_uni)[nz % n_c]]))
+    rows, _, counts, codes_of = _leaves(clips, keep)
+    speed = clips["avg_speed"].to_numpy(np.float64)[rows]
     table = allocate(counts, n, gamma)
-    lut = np.full(len(s_uni) * n_c, -1, dtype=np.int64)
-    t_combo = (pd.Index(s_uni).get_indexer(table["subset"]) * n_c + pd.Index(c_uni).get_indexer(table["category"]))
-    lut[t_combo] = np.arange(len(table))
-    codes = lut[combo]
+    codes = codes_of(table)
     picked = regular_picks(codes, speed, _Rows(clips.index, rows), table["quota"].to_numpy())
     table["picked"] = np.bincount(codes[picked], minlength=len(table)).astype(np.int64)
+    return pa.array(clips.index.take(rows[picked]), type=pa.string()).to_pylist(), table
+
+
+def diversity_pick_cost(clips: pd.DataFrame, cost: np.ndarray, budget: float, gamma: float,
+                        keep: np.ndarray | None = None, integral: bool = True) -> tuple[list[str], pd.DataFrame]:
+    """Ego-Diversity with a budget in cost (docs/DESIGN.md §11): the leaves' γ-tempered shares P (as in
+    :func:`allocate`) split ``budget`` into cost quotas (:func:`curation.cost.cost_quotas`, largest
+    remainder when ``integral``); inside a leaf, sorted by speed (ties by clip id), the regular picks
+    of the largest count that fits its quota, then its other clips that still fit
+    (:func:`curation.cost.leaf_fill`); what the leaves leave is spent where a leaf is furthest below
+    its quota (:func:`curation.cost.deficit_topup`). Every leaf ends within one clip's cost of its quota.
+
+    cost: (n_kept,) cost of each kept row, in row order. Returns (ids, table): the table's ``quota``
+    and ``picked`` are in cost, ``clips`` the clips picked per leaf.
+    """
+    from curation.cost import cost_quotas, deficit_topup, leaf_fill
+
+    rows, _, counts, codes_of = _leaves(clips, keep)
+    cost = np.asarray(cost, dtype=np.float64)
+    speed = clips["avg_speed"].to_numpy(np.float64)[rows]
+    table = allocate(counts, 0, gamma)          # the shares P only
+    codes = codes_of(table)
+    order = regular_picks(codes, speed, _Rows(clips.index, rows), np.bincount(codes, minlength=len(table)))
+    # ``order``: every kept row, leaf by leaf, slow to fast (the regular picks of a full quota)
+    c_sorted, l_sorted = cost[order], codes[order]
+    capacity = np.bincount(codes, weights=cost, minlength=len(table))
+    quota = cost_quotas(table["P"].to_numpy(), capacity, budget, integral)
+    taken = np.zeros(order.size, dtype=bool)
+    starts = np.searchsorted(l_sorted, np.arange(len(table)))
+    ends = np.searchsorted(l_sorted, np.arange(len(table)), side="right")
+    for lf in range(len(table)):  # a handful of leaves
+        taken[starts[lf] + leaf_fill(c_sorted[starts[lf]:ends[lf]], quota[lf])] = True
+    taken = deficit_topup(l_sorted, c_sorted, taken, quota, budget - float(c_sorted[taken].sum()))
+    picked = order[taken]
+    table["quota"] = quota
+    table["picked"] = np.bincount(l_sorted[taken], weights=c_sorted[taken], minlength=len(table))
+    table["clips"] = np.bincount(l_sorted[taken], minlength=len(table)).astype(np.int64)
     return pa.array(clips.index.take(rows[picked]), type=pa.string()).to_pylist(), table
 
 
@@ -219,3 +268,18 @@ def random_selection(pool, n: int, labeled=(), seed: int = 0, allow_fewer: bool 
     perm = np.random.default_rng(int(seed)).permutation(len(cands))[:k]
     params = {"n": int(n), "seed": int(seed), "allow_fewer": bool(allow_fewer)}
     return Selection(ids=[cands[i] for i in perm], strategy="random", params=params)
+
+
+def ego_diversity_within(pool, cost, budget: float, gamma: float = 0.5, labeled=(), seed: int = 0,
+                         integral: bool = True) -> Selection:
+    """Ego-Diversity filling a budget in cost among the unlabeled clips (:func:`diversity_pick_cost`).
+    cost: a Series of the candidates' costs (index clip_id, the pool's order)."""
+    if not (isinstance(gamma, int | float | np.floating) and math.isfinite(gamma)) or gamma < 0:
+        raise SelectionError(f"gamma must be a finite number >= 0, got {gamma}")
+    keep = candidate_mask(pool, labeled)
+    c = pd.Series(cost).reindex(pool.clips.index[keep]).to_numpy(np.float64)
+    ids, table = diversity_pick_cost(pool.clips, c, float(budget), float(gamma),
+                                     keep=None if keep.all() else keep, integral=integral)
+    params = {"n": len(ids), "gamma": float(gamma), "tau_c": float(pool.tau_c), "seed": int(seed),
+              "allow_fewer": False}
+    return Selection(ids=ids, strategy="ego_diversity", params=params, allocation=table)

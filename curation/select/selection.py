@@ -22,6 +22,8 @@ class Selection:
     params: JSON-serialisable ``get_params()``-style dict (budget ``n``, seed, ...), enough to re-run it.
     allocation: Ego-Diversity's table, columns :data:`ALLOCATION_COLUMNS` (None for other strategies).
     scores: per candidate clip (index ``clip_id``), columns :data:`SCORE_COLUMNS` (planning criteria only).
+    cost: for a budget in another unit than clips (curation.cost): the budget's record plus ``total``
+    and ``per_clip`` (the estimated cost of each selected clip, in ``ids`` order); None otherwise.
     """
 
     ids: list[str]
@@ -29,6 +31,7 @@ class Selection:
     params: dict
     allocation: pd.DataFrame | None = None
     scores: pd.DataFrame | None = field(default=None, repr=False)
+    cost: dict | None = field(default=None, repr=False)
 
     def __post_init__(self):
         object.__setattr__(self, "ids", [str(i) for i in self.ids])
