@@ -85,7 +85,8 @@ def _(pool, selection):
 @app.cell
 def _(pool, selection):
     picked = nb.selected_table(pool, selection.ids)
-    mo.vstack([mo.md("## Picked clips"), mo.ui.table(picked, selection=None, page_size=15)])
+    mo.vstack([mo.md("## Picked clips"), mo.ui.table(picked, selection=None, page_size=15,  # files keep full precision
+                                                    format_mapping=charts.display_formats(picked.columns))])
     return (picked,)
 
 

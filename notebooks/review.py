@@ -1,7 +1,9 @@
 """Review the planning criteria: planner outputs (a file, a checkpoint, or the first round trained
 here), α/β controls, the ranked clips with DE/SC/AU, their distributions and the overlap of the
 DE/SC/AU/mixture top-n, review decisions (approve, reject, defer, with a note; stored as
-activead.review/v1 and reloaded on reopening), and the chosen clip in the embedded viser view.
+activead.review/v1 and reloaded on reopening), "more like this" (the chosen clip's nearest clips by
+the planner's embedding, added to the review queue in one click), and the chosen clip in the
+embedded viser view.
 
     marimo run notebooks/review.py -- --outputs O.npz [--labeled M.json] [--review R.json] [--force]
     python notebooks/review.py --dataroot D --version V --outputs O.npz --alpha 1 --beta 1 --top 10
@@ -28,7 +30,7 @@ def _():
     args = nb.notebook_args(mo, {**nb.POOL_ARGS, "outputs": None, "checkpoint": None, "planner": "lidar-bev",
                                  "labeled": None, "alpha": 1.0, "beta": 1.0, "top": 10, "seed": 0,
                                  "train_fraction": 0.1, "gamma": 0.5, "cache": None, "viewer": True,
-                                 "review": None, "force": False})
+                                 "review": None, "force": False, "similar_k": 10})
     return (args,)
 
 
@@ -64,7 +66,7 @@ def _(args, ckpt_box, outputs_box, pool, train_button):
 
         fitted = get_planner(args["planner"]).load(ckpt_box.value)
         unl = [c for c in pool.clip_ids if c not in set(labeled)]
-        outputs, source = fitted.predict(pool, unl), ckpt_box.value
+        outputs, source = nb.predict(fitted, pool, unl), ckpt_box.value  # progress on the app's console
     elif train_button.value:
         cache = args["cache"] or os.path.join(str(activead_home()), "app", "rounds")
         manifest_path, path = api.first_round(pool, cache, fraction=args["train_fraction"], gamma=args["gamma"],
@@ -116,12 +118,18 @@ def _(args, pool):
 
 
 @app.cell
-def _(get_review, ranked, table):
+def _():
+    get_queue, set_queue = mo.state([])  # clip ids to review next, in order ("more like this" adds to it)
+    return get_queue, set_queue
+
+
+@app.cell
+def _(get_queue, get_review, ranked, table):
     decided = get_review().clips
     if len(table.value):
         chosen = str(table.value["clip_id"].iloc[0])
-    else:  # the best-ranked clip not decided yet (the first if all are)
-        chosen = next((str(c) for c in ranked.index if str(c) not in decided), str(ranked.index[0]))
+    else:  # the first undecided clip of the queue, else the best-ranked one (the first if all are decided)
+        chosen = next((str(c) for c in [*get_queue(), *ranked.index] if str(c) not in decided), str(ranked.index[0]))
     return (chosen,)
 
 
@@ -135,12 +143,67 @@ def _(chosen, get_review, pool):
                                   tooltip="Ctrl-Alt-R")
     defer_btn = mo.ui.run_button(label="defer", kind="neutral", keyboard_shortcut="Ctrl-Alt-d",
                                  tooltip="Ctrl-Alt-D")
+    more_btn = mo.ui.run_button(label="more like this", tooltip="the nearest clips by the planner's embedding")
     state = f"decided **{prev.decision}** by {prev.reviewer} at {prev.time}" if prev else "not decided yet"
     mo.vstack([mo.md(f"## Decide clip `{chosen}` ({pool.clips.loc[chosen, 'scene_name']}): {state}"), note_box,
-               mo.hstack([approve_btn, reject_btn, defer_btn], justify="start"),
+               mo.hstack([approve_btn, reject_btn, defer_btn, more_btn], justify="start"),
                mo.md("Shortcuts: Ctrl-Alt-A approve, Ctrl-Alt-R reject, Ctrl-Alt-D defer (outside the note box). "
                      "Pick another clip in the table above; without a pick, the best-ranked undecided clip.")])
-    return approve_btn, defer_btn, note_box, reject_btn
+    return approve_btn, defer_btn, more_btn, note_box, reject_btn
+
+
+@app.cell
+def _(args, chosen, labeled, more_btn, outputs, pool, scores):
+    from curation.errors import ActiveADError
+    from curation.similar import similar_clips
+
+    near = None
+    add_btn = mo.ui.run_button(label="add them to the review queue")
+    if not more_btn.value:
+        similar_view = mo.md("")
+    else:
+        try:  # the review's own scores (α, β above) beside each neighbour
+            near = similar_clips(pool, outputs, chosen, k=int(args["similar_k"]), with_scores=False,
+                                 exclude=labeled).join(scores[["DE", "SC", "AU", "score", "rank"]]
+                                                       .rename(columns={"rank": "score_rank"}))
+        except ActiveADError as e:
+            similar_view = mo.md(f"**more like this:** {e}")
+        else:
+            shown_near = near.reset_index()[["rank", "clip_id", "similarity", "scene_name", "subset", "category",
+                                             "avg_speed", "DE", "SC", "AU", "score", "score_rank"]]
+            similar_view = mo.vstack([
+                mo.md(f"### More like `{chosen}`: the {len(near)} nearest unlabeled clips by cosine of the "
+                      "planner's clip embedding"),
+                mo.Html(nb.table_html(shown_near, "activead-similar", key="clip_id",
+                                      formats=charts.display_formats(shown_near.columns))),
+                add_btn])
+    similar_view  # noqa: B018  (the cell output)
+    return add_btn, near
+
+
+@app.cell
+def _(add_btn, chosen, get_queue, get_review, near, set_queue):
+    if add_btn.value and near is not None:  # the chosen clip first (it stays chosen), then its neighbours
+        decided_now = get_review().clips
+        queued = list(get_queue())
+        queued += [c for c in [chosen, *map(str, near.index)] if c not in queued and c not in decided_now]
+        set_queue(queued)
+    return
+
+
+@app.cell
+def _(get_queue, get_review, pool, scores):
+    queue_ids = list(get_queue())
+    queue_rows = pool.clips.loc[queue_ids, ["scene_name", "subset", "category"]].join(
+        scores[["DE", "SC", "AU", "score", "rank"]]).reset_index()
+    queue_rows.insert(0, "order", range(1, len(queue_rows) + 1))
+    queue_rows["decision"] = [get_review().clips[c].decision if c in get_review().clips else "—"
+                              for c in queue_ids]
+    mo.vstack([mo.md(f"## Review queue: {len(queue_ids)} clips"
+                     + ("" if queue_ids else " (\"more like this\" adds the chosen clip's neighbours here)")),
+               mo.Html(nb.table_html(queue_rows, "activead-queue", key="clip_id",
+                                 formats=charts.display_formats(queue_rows.columns)))])
+    return
 
 
 @app.cell

@@ -4,6 +4,7 @@ viewer of one clip)."""
 from __future__ import annotations
 
 import ipaddress
+import json
 import os
 import re
 import secrets
@@ -194,11 +195,15 @@ def run_app(dataroot: DataRoot = None, version: Version = None, splits: Splits =
     if results:
         args += ["--results", os.path.abspath(results)]
     port = port or free
+    from curation.viz.app_server import PREWARM_ENV
+
     env = {**os.environ, nb.SHARED_ARGS_ENV: "1", ex.EXPORTS_ENV: export_dir,
-           ex.ANYWHERE_ENV: "1" if allow_write_anywhere else ""}
+           ex.ANYWHERE_ENV: "1" if allow_write_anywhere else "",
+           PREWARM_ENV: json.dumps({"dataroot": src.dataroot, "version": src.version, "splits": splits,
+                                    "split": split})}  # the server reads the pool while it starts
     secret = secrets.token_urlsafe(24) if token else ""
     auth = ["--token", "--token-password-file", "-"] if token else ["--no-token"]  # the token on stdin, not in ps
-    cmd = [sys.executable, "-m", "marimo", "-q", "run", str(nbdir), "--host", host, "--port", str(port),
+    cmd = [sys.executable, "-m", "curation.viz.app_server", "-q", "run", str(nbdir), "--host", host, "--port", str(port),
            "--headless", *auth, "--no-sandbox", "--", *args]
     shown = f"[{host}]" if ":" in host else host
     url = f"http://{shown}:{port}/?file={HOME}" + (f"&access_token={secret}" if token else "")

@@ -104,7 +104,8 @@ def _scores_frame(scores: pd.DataFrame) -> pd.DataFrame:
 CRITERION_TITLES = {"DE": "DE (m)", "SC": "SC", "AU": "AU", "score": "score L"}
 #: display formats of the tables the notebooks show (files keep full precision)
 DISPLAY_FORMATS = {"avg_speed": "{:.2f}", "DE": "{:.3f}", "SC": "{:.3f}", "AU": "{:.3f}", "score": "{:.3f}",
-                   "DE_norm": "{:.3f}", "SC_norm": "{:.3f}", "AU_norm": "{:.3f}", "P": "{:.3f}", "speed": "{:.2f}"}
+                   "DE_norm": "{:.3f}", "SC_norm": "{:.3f}", "AU_norm": "{:.3f}", "P": "{:.3f}", "speed": "{:.2f}",
+                   "similarity": "{:.3f}"}
 
 
 def display_formats(columns) -> dict:

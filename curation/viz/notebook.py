@@ -5,8 +5,11 @@ logic lives here: that is :mod:`curation.api`, :mod:`curation.strategies` and :m
 from __future__ import annotations
 
 import html
+import math
 import os
 import sys
+import threading
+from collections import OrderedDict
 
 import pandas as pd
 
@@ -81,13 +84,96 @@ def notebook_args(mo, defaults: dict, argv: list[str] | None = None) -> dict:
     return out
 
 
+#: pools opened in this process, shared by every notebook session: ``activead app`` serves all the
+#: notebooks from one marimo server whose sessions run as threads of one process (marimo's run mode
+#: without ``isolate_apps``), so a second session, or another notebook, reuses the pool the first one
+#: read. {(dataroot, version, splits): (source signature, {(split, tau_c): Pool})}, least recently
+#: used dropped beyond MAX_POOLS. Notebooks only read a pool; they never change its frames or clips.
+MAX_POOLS = 4
+_POOLS: OrderedDict = OrderedDict()
+_POOLS_LOCK = threading.Lock()
+_LOAD_LOCKS: dict = {}
+
+
+def _entries(folder: str) -> tuple | None:
+    """(name, size, mtime ns) of a folder's entries, sorted; None when it cannot be listed."""
+    try:
+        with os.scandir(folder) as it:
+            out = []
+            for e in it:
+                try:
+                    st = e.stat()
+                except OSError:
+                    continue
+                out.append((e.name, st.st_size, st.st_mtime_ns))
+    except OSError:
+        return None
+    return tuple(sorted(out))
+
+
+def source_signature(dataroot: str, version: str, splits: str | None = None) -> tuple:
+    """What a pool is read from, cheaply: (name, size, mtime ns) of the dataroot's own entries (build
+    markers, splits), of ``<version>/`` (the tables, splits.json), of ``can_bus/`` and of the
+    ``splits`` file. A table rewritten, a CAN bus file added or a splits file edited changes it."""
+    sig = [_entries(dataroot), _entries(os.path.join(dataroot, version)),
+           _entries(os.path.join(dataroot, "can_bus"))]
+    if splits:
+        try:
+            st = os.stat(splits)
+            sig.append((st.st_size, st.st_mtime_ns))
+        except OSError:
+            sig.append(None)
+    return tuple(sig)
+
+
 def open_pool(dataroot: str | None, version: str | None, splits: str | None = None, split: str | None = None,
               tau_c: float = DEFAULT_TAU_C, progress: bool = True):
     """The pool the notebook works on: a nuScenes-format dataroot, or the embedded default pool (which
-    ``activead app`` builds before serving; a notebook never starts the build)."""
-    from curation import api
+    ``activead app`` builds before serving; a notebook never starts the build).
 
-    return api.open_pool(dataroot, version, splits, split, tau_c, build=False, progress=progress)
+    The dataset is read once per process and reused while its files are unchanged
+    (:func:`source_signature`, checked on every call); ``split`` and ``tau_c`` are derived from it
+    (``Pool.with_tau_c``, ``Pool.split``: what loading with them gives). The same arguments give the
+    same Pool object, whose fingerprint keys whatever is derived from it. Sessions asking at once
+    wait for one read."""
+    from curation import api
+    from curation.pool.default import ensure_default_pool
+
+    bad_tau = not (isinstance(tau_c, int | float) and math.isfinite(tau_c)) or tau_c < 0
+    if (dataroot and not version) or bad_tau:  # api's one-line errors, raised before any read
+        return api.open_pool(dataroot, version, splits, split, tau_c, build=False, progress=progress)
+    if dataroot:
+        root, ver = os.path.abspath(os.path.expanduser(str(dataroot))), str(version)
+    else:
+        root, default_version = ensure_default_pool(progress=progress, build=False)
+        ver = str(version or default_version)
+    splits_abs = os.path.abspath(os.path.expanduser(str(splits))) if splits else None
+    key, sub = (root, ver, splits_abs), (split or None, float(tau_c))
+    with _POOLS_LOCK:
+        load_lock = _LOAD_LOCKS.setdefault(key, threading.Lock())
+    with load_lock:
+        sig = source_signature(root, ver, splits_abs)
+        with _POOLS_LOCK:
+            held = _POOLS.get(key)
+            if held is None or held[0] != sig:
+                held = None
+            else:
+                _POOLS.move_to_end(key)
+        if held is None:
+            base = api.open_pool(root, ver, splits_abs, None, DEFAULT_TAU_C, build=False, progress=progress)
+            held = (sig, {(None, float(DEFAULT_TAU_C)): base})
+            with _POOLS_LOCK:
+                _POOLS[key] = held
+                while len(_POOLS) > MAX_POOLS:
+                    _POOLS.popitem(last=False)
+        derived = held[1]
+        if sub not in derived:
+            base = derived[(None, float(DEFAULT_TAU_C))]
+            at_tau = derived.get((None, float(tau_c)))
+            if at_tau is None:
+                at_tau = derived[(None, float(tau_c))] = base.with_tau_c(float(tau_c))
+            derived[sub] = at_tau.split(split or None)
+        return derived[sub]
 
 
 def running_as_app(mo) -> bool:
@@ -98,18 +184,25 @@ def running_as_app(mo) -> bool:
         return False
 
 
-def table_html(df: pd.DataFrame, css_class: str, key: str | None = None, floats: str = "{:.3f}") -> str:
+def table_html(df: pd.DataFrame, css_class: str, key: str | None = None, floats: str = "{:.3f}",
+               formats: dict | None = None) -> str:
     """A plain HTML table with ``class=css_class``; rows carry ``data-key`` from column ``key``.
 
-    Cells carry ``data-col``, so a browser test reads a value with ``tr[data-key=K] td[data-col=C]``.
+    Floats show as ``formats[column]`` (e.g. :func:`curation.viz.charts.display_formats`), else as
+    ``floats``; a missing value as "—". Cells carry ``data-col``, so a browser test reads a value with
+    ``tr[data-key=K] td[data-col=C]``.
     """
+    formats = formats or {}
     cols = list(df.columns)
     head = "".join(f"<th>{html.escape(str(c))}</th>" for c in cols)
     rows = []
     for rec in df.itertuples(index=False, name=None):
         cells = []
         for c, v in zip(cols, rec, strict=True):
-            text = floats.format(v) if isinstance(v, float) else str(v)
+            if isinstance(v, float):
+                text = "—" if v != v else formats.get(c, floats).format(v)
+            else:
+                text = str(v)
             cells.append(f'<td data-col="{html.escape(str(c))}">{html.escape(text)}</td>')
         k = rec[cols.index(key)] if key else ""
         rows.append(f'<tr data-key="{html.escape(str(k))}">{"".join(cells)}</tr>')
@@ -164,6 +257,15 @@ def select_by_command(pool, strategy: str, n: int, labeled=(), outputs=None, see
 
     return api.select(pool, canonical_strategy(strategy), n, labeled, params, seed, outputs=outputs,
                       allow_fewer=allow_fewer)
+
+
+def predict(fitted, pool, clip_ids, progress: bool = True):
+    """``fitted.predict(pool, clip_ids)``, with its progress bar (BEV cache, frames) on stderr, the
+    app's console, where the planner's predict takes ``progress``."""
+    import inspect
+
+    kw = {"progress": progress} if "progress" in inspect.signature(fitted.predict).parameters else {}
+    return fitted.predict(pool, list(clip_ids), **kw)
 
 
 def check_choice(key: str, value, choices) -> None:

@@ -238,3 +238,39 @@ def test_criteria_charts_have_four_distinct_x_domains_and_the_3d_view_a_legend(r
     assert _until(lambda: viser.locator("ul.activead-legend").count() > 0, 60), "no legend in the 3D view"
     assert "recorded trajectory" in viser.locator("ul.activead-legend").inner_text()
     page.screenshot(path=str(ARTIFACTS / "review_legend.png"), full_page=True)
+
+
+def test_more_like_this_shows_the_neighbours_and_one_click_queues_them(review_server, browser_context):
+    from curation.outputs import load_outputs
+    from curation.similar import similar_clips
+
+    url, review, pool, out, _, _ = review_server
+    page = browser_context.new_page()
+    page.goto(url)
+    page.wait_for_selector("table.activead-queue", timeout=120_000)
+    heading = page.locator("h2", has_text="Decide clip")
+    m = _until(lambda: re.search(r"Decide clip (\w+)", heading.inner_text()), 30)
+    assert m, "no chosen clip"
+    chosen = m.group(1)
+    assert not _rows(page, "activead-queue") and "Review queue: 0 clips" in page.locator("h2", has_text="Review queue").inner_text()
+
+    page.get_by_role("button", name="more like this", exact=True).click()
+    want = similar_clips(pool, load_outputs(out), chosen, k=10, with_scores=False)
+    shown = _until(lambda: _rows(page, "activead-similar"), 60)
+    assert list(shown) == list(want.index)  # nearest first, the chosen clip itself left out
+    for cid, r in shown.items():
+        assert r["subset"] == want.at[cid, "subset"] and r["category"] == want.at[cid, "category"]
+        assert r["similarity"] == f"{want.at[cid, 'similarity']:.3f}"  # rounded for display
+        assert all(re.fullmatch(r"-?\d+\.\d{3}", r[c]) for c in ("DE", "SC", "AU", "score")), r
+    page.screenshot(path=str(ARTIFACTS / "review_more_like_this.png"), full_page=True)
+
+    page.get_by_role("button", name="add them to the review queue", exact=True).click()
+    decided = set(json.load(open(review))["clips"]) if os.path.exists(review) else set()
+    queue = [c for c in [chosen, *want.index] if c not in decided]
+    got = _until(lambda: list(_rows(page, "activead-queue")) == queue and _rows(page, "activead-queue"), 60)
+    assert got, f"queue {list(_rows(page, 'activead-queue'))}, expected {queue}"
+    assert f"Review queue: {len(queue)} clips" in page.locator("h2", has_text="Review queue").inner_text()
+    assert chosen in heading.inner_text()  # the clip under review stays; its neighbours come next
+    page.get_by_role("button", name="defer", exact=True).click()  # decide it: the first neighbour comes up
+    assert _until(lambda: queue[1] in heading.inner_text(), 60)
+    assert _until(lambda: _rows(page, "activead-queue").get(chosen, {}).get("decision") == "defer", 30)
