@@ -147,15 +147,23 @@ def _sweeps_signature(pool: Pool, clip_id: str) -> str:
     return h.hexdigest()
 
 
+#: a read of at least this many clips shows a progress bar even when every clip is cached (about 10 ms
+#: a clip on 2 cores: the sweeps' signatures and the array); smaller ones (predict's chunks) stay quiet
+READ_BAR_MIN_CLIPS = 128
+
+
 def load_bev(pool: Pool, clip_ids, cfg: BEVConfig, progress: bool = True) -> np.ndarray:
     """(F, H, W) uint8 for every key frame of ``clip_ids`` (pool order of frames within a clip), built
-    into the cache on first use and read back after."""
+    into the cache on first use and read back after. With ``progress``, a bar on stderr: over the
+    clips to build (frames/s), and over every clip when a long read (READ_BAR_MIN_CLIPS) is all cached."""
     d = cache_dir(pool, cfg)
     os.makedirs(d, exist_ok=True)
     clip_ids = list(clip_ids)
     n = int(pool.clips.loc[clip_ids, "n_frames"].sum()) if clip_ids else 0
     out = np.zeros((n, cfg.size, cfg.size), dtype=np.uint8)
-    sigs = {c: _sweeps_signature(pool, c) for c in clip_ids}
+    long_read = progress and len(clip_ids) >= READ_BAR_MIN_CLIPS
+    check = tqdm(clip_ids, desc="BEV cache (check)", unit="clip", disable=not long_read, leave=False)
+    sigs = {c: _sweeps_signature(pool, c) for c in check}
 
     def fresh(c):
         stem = os.path.join(d, _cache_name(c))
@@ -166,7 +174,10 @@ def load_bev(pool: Pool, clip_ids, cfg: BEVConfig, progress: bool = True) -> np.
             return False
 
     missing = [c for c in clip_ids if not fresh(c)]
-    bar = tqdm(total=len(missing), desc="BEV cache", unit="clip", disable=not progress or not missing)
+    if missing:
+        bar = tqdm(total=len(missing), desc="BEV cache", unit="clip", disable=not progress)
+    else:
+        bar = tqdm(total=len(clip_ids), desc="BEV cache (read)", unit="clip", disable=not long_read)
     pos = 0
     stale = set(missing)
     for c in clip_ids:
@@ -189,6 +200,8 @@ def load_bev(pool: Pool, clip_ids, cfg: BEVConfig, progress: bool = True) -> np.
             # between the two leaves an old or no signature, so the clip is rebuilt next time
             bar.update(1)
             bar.set_postfix(frames_per_s=f"{bar.n * nf / max(bar.format_dict['elapsed'], 1e-9):.0f}")
+        elif not missing:
+            bar.update(1)
         out[pos:pos + nf] = arr
         pos += nf
     bar.close()
