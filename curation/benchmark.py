@@ -53,6 +53,7 @@ class Preset:
     gammas: tuple[float, ...] = GAMMAS
     short_budgets: tuple[float, ...] | None = None  # the ablations' budgets (None: all of ``budgets``)
     eval_splits: tuple[str, ...] = ("val", "test")  # the first is the loop's primary eval split
+    cost: dict = field(default_factory=dict)  # LoopConfig's budget-unit fields (docs/DESIGN.md §11); {} = clips
 
     def budgets_of(self, strategy: str) -> tuple[float, ...]:
         """The budgets a strategy runs at: Table 3's ablations stop at ``short_budgets``."""
@@ -198,7 +199,7 @@ class Benchmark:
         ev = self.preset.eval_splits
         return LoopConfig(strategy, schedule=tuple(schedule or self.preset.budgets_of(strategy)), seed=seed,
                           gamma=gamma, planner=self.preset.planner, planner_params=dict(self.preset.planner_params),
-                          eval_split=ev[0], extra_eval_splits=tuple(ev[1:]))
+                          eval_split=ev[0], extra_eval_splits=tuple(ev[1:]), **self.preset.cost)
 
     # ------------------------------------------------------------------ tasks
     def tasks(self) -> list[tuple[int, str, object]]:
@@ -284,7 +285,9 @@ class Benchmark:
             for split, m in r.eval_metrics.items():
                 rows += metric_rows(m, s, b, seed, split)
             if s == "activead" and r.scores is not None and r.round == 0:
-                extra = {"overlap": {str(seed): overlap(r.scores, len(r.next_ids))}}
+                extra["overlap"] = {str(seed): overlap(r.scores, len(r.next_ids))}
+            if r.realised:  # what each round's labeled set cost: clips, key frames, boxes (the Oracle's)
+                extra.setdefault("realised", {}).setdefault(f"{s}/seed{seed}", {})[f"{b:g}"] = r.realised
         return rows, extra
 
     def _full(self, seed: int) -> list[dict]:
@@ -475,7 +478,43 @@ def tables(results: pd.DataFrame, extra: dict, preset_budgets) -> dict[str, str]
         for a in keys:
             lines.append(f"| {a} | " + " | ".join(f"{np.mean([ov[s][a][b] for s in ov]):.2f}" for b in keys) + " |")
         out["Fig. 5: overlap of the DE / SC / AU / mixture top-n (round 1, mean over seeds)"] = "\n".join(lines)
+    if extra.get("realised"):
+        out["Metric vs realised boxes labeled (the Oracle's count on the labeled key frames, mean over seeds)"] = \
+            realised_table(results, extra["realised"])
     return out
+
+
+def realised_points(results: pd.DataFrame, realised: dict, metric: str = "L2_avg") -> pd.DataFrame:
+    """One row per strategy × budget: the mean over seeds of the labeled set's realised boxes (and clips)
+    and of ``metric``. realised: extra["realised"], {"<strategy>/seed<k>": {"<budget>": {"clips",
+    "frames", "boxes"}}}."""
+    recs = []
+    for key, per_budget in realised.items():
+        s, _, seed = key.rpartition("/seed")
+        for b, r in per_budget.items():
+            recs.append({"strategy": s, "seed": int(seed), "budget": float(b), "boxes": r.get("boxes"),
+                         "clips": r.get("clips")})
+    if not recs:
+        return pd.DataFrame(columns=["strategy", "budget", "clips", "boxes", metric])
+    df = pd.DataFrame(recs).groupby(["strategy", "budget"], sort=False)[["clips", "boxes"]].mean().reset_index()
+    m = results[results.metric == metric] if len(results) else results
+    val = m.groupby(["strategy", "budget"])["value"].mean() if len(m) else pd.Series(dtype=float)
+    df[metric] = [float(val.get((r.strategy, r.budget), np.nan)) for r in df.itertuples(index=False)]
+    return df.sort_values(["strategy", "budget"]).reset_index(drop=True)
+
+
+def realised_table(results: pd.DataFrame, realised: dict, metric: str = "L2_avg") -> str:
+    """:func:`realised_points` as markdown: strategy, budget, clips, boxes, the metric, and the metric's
+    change per 1,000 boxes since the strategy's previous budget."""
+    df = realised_points(results, realised, metric)
+    lines = [f"| strategy | budget | clips | boxes | {metric} | Δ{metric} per 1k boxes |", "|---|---|---|---|---|---|"]
+    for s, g in df.groupby("strategy", sort=False):
+        prev = None
+        for r in g.itertuples(index=False):
+            slope = "—" if prev is None or r.boxes == prev[0] else f"{1000 * (getattr(r, metric) - prev[1]) / (r.boxes - prev[0]):+.4f}"
+            lines.append(f"| {s} | {r.budget:.0%} | {r.clips:.0f} | {r.boxes:.0f} | {_fmt(getattr(r, metric), None)} | {slope} |")
+            prev = (r.boxes, getattr(r, metric))
+    return "\n".join(lines)
 
 
 def _markdown(df: pd.DataFrame) -> str:

@@ -197,7 +197,7 @@ class Budget:
 
     def label(self) -> str:
         """``12 boxes``, ``3.5 cost``: the amount with its unit, for messages."""
-        return f"{_num(self.amount, self.model.integral)} {self.unit}"
+        return f"{_num(self.amount, False)} {self.unit}"
 
     def record(self) -> dict:
         """The budget as a manifest records it (without the per-clip costs)."""

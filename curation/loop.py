@@ -61,6 +61,12 @@ class LoopConfig:
     train_split: str = "train"
     eval_split: str = "val"
     extra_eval_splits: tuple[str, ...] = ()  # also evaluated every round (e.g. ("test",)); never used to select
+    # the schedule's unit (docs/DESIGN.md §11): clips, or fractions of the train split's frames, boxes or cost
+    budget_unit: str = "clips"
+    cost_csv: str | None = None
+    cost_constant: float | None = None
+    box_score: float = 0.5
+    cost_fill: str = "ratio"
 
     def __post_init__(self):
         strategies.get(self.strategy)  # an unknown name raises SelectionError listing the known ones
@@ -81,6 +87,16 @@ class LoopConfig:
             raise SelectionError(f"gamma must be >= 0, got {self.gamma}")
         if self.tau_c < 0:
             raise SelectionError(f"tau_c must be >= 0, got {self.tau_c}")
+        model = self.cost_model()
+        if model is not None:
+            from curation.cost import Budget
+            Budget(1.0, model, self.cost_fill)  # checks the fill rule
+
+    def cost_model(self):
+        """The curation.cost.CostModel of a schedule in frames, boxes or cost; None for clips."""
+        from curation.cost import CostModel
+        model = CostModel(self.budget_unit, self.box_score, self.cost_constant, self.cost_csv)
+        return None if self.budget_unit == "clips" else model
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -88,6 +104,9 @@ class LoopConfig:
         d["extra_eval_splits"] = list(self.extra_eval_splits)
         if not d["extra_eval_splits"]:  # runs from before the field existed keep their identity
             del d["extra_eval_splits"]
+        if self.budget_unit == "clips":  # so do runs in clips from before cost budgets
+            for k in ("budget_unit", "cost_csv", "cost_constant", "box_score", "cost_fill"):
+                del d[k]
         return d
 
     @property
@@ -105,6 +124,7 @@ class RoundResult:
     next_ids: list[str]
     scores: pd.DataFrame | None
     eval_metrics: dict = field(default_factory=dict)  # split -> evaluate() dict; metrics is the eval_split's
+    realised: dict = field(default_factory=dict)  # the labeled set's realised cost: {"clips", "frames", "boxes"}
 
 
 def budgets(n_train: int, schedule) -> list[int]:
@@ -158,8 +178,11 @@ class ActiveLearningLoop:
         self.params = self.spec.make_params(gamma=config.gamma, alpha=config.alpha, beta=config.beta,
                                             eps_a=config.eps_a, delta_d=config.delta_d)
         self._sel = self._sel_inputs = None  # the last query's Selection and Inputs (for the manifest)
-        self.budgets = budgets(len(self.train), config.schedule)
-        if len(set(self.budgets)) < len(self.budgets):  # rounds capped by the clips left: none retrains for nothing
+        self.cost_model = config.cost_model()
+        # clips: cumulative clip counts; frames/boxes/cost: none (each round's is found when it is selected)
+        self.budgets = budgets(len(self.train), config.schedule) if self.cost_model is None else \
+            [None] * len(config.schedule)
+        if self.cost_model is None and len(set(self.budgets)) < len(self.budgets):  # rounds capped by the clips left: none retrains for nothing
             k = next(i for i in range(1, len(self.budgets)) if self.budgets[i] == self.budgets[i - 1])
             raise SelectionError(f"schedule: {len(self.budgets)} rounds on {len(self.train)} {config.train_split} "
                                  f"clips, but round {k} would add no clip (budgets {self.budgets[:k + 1]}); "
@@ -210,7 +233,8 @@ class ActiveLearningLoop:
         if os.path.exists(os.path.join(d, "scores.parquet")):
             scores = pd.read_parquet(os.path.join(d, "scores.parquet"))
         return RoundResult(st["round"], st["budget"], [r["id"] for r in st["labeled"]], st["metrics"],
-                           st["next"], scores, st.get("eval_metrics") or {self.config.eval_split: st["metrics"]})
+                           st["next"], scores, st.get("eval_metrics") or {self.config.eval_split: st["metrics"]},
+                           st.get("realised") or {})
 
     # ------------------------------------------------------------------ one round
     def run(self, resume: bool = False) -> list[RoundResult]:
@@ -235,7 +259,7 @@ class ActiveLearningLoop:
             for cid in new:
                 joined.setdefault(cid, k)
             labeled = labeled + list(new)
-            if len(labeled) != self.budgets[k] or len(set(labeled)) != len(labeled):
+            if (self.cost_model is None and len(labeled) != self.budgets[k]) or len(set(labeled)) != len(labeled):
                 raise ActiveADError(f"round {k}: {len(labeled)} labeled clips, expected {self.budgets[k]} distinct")
             self.oracle.reveal(labeled)
             last = k + 1 == len(self.budgets)
@@ -243,14 +267,17 @@ class ActiveLearningLoop:
                 fitted, evals, unl_out = None, {}, None
             else:
                 # only the planning criteria and coreset read the planner's outputs on the train clips
-                uses_outputs = bool({"outputs", "embedding"} & set(self.spec.needs))
+                uses_outputs = bool({"outputs", "embedding"} & set(self.spec.needs)) or \
+                    self.config.budget_unit == "boxes"  # boxes are estimated from the planner's detections
                 fitted, evals, unl_out = self._train_eval(k, labeled, need_outputs=not last and uses_outputs)
             metrics = evals.get(self.config.eval_split, {})
             next_ids, scores, sel_params = [], None, {}
             if k + 1 < len(self.budgets):
-                sel = self._query(k, labeled, self.budgets[k + 1] - self.budgets[k], unl_out)
+                n_next = self.budgets[k + 1] - self.budgets[k] if self.cost_model is None else None
+                sel = self._query(k, labeled, n_next, unl_out)
                 next_ids, scores, sel_params = list(sel.ids), sel.scores, sel.params
-            res = RoundResult(k, self.budgets[k], list(labeled), metrics, next_ids, scores, evals)
+            res = RoundResult(k, len(labeled) if self.cost_model is not None else self.budgets[k], list(labeled),
+                              metrics, next_ids, scores, evals, self.realised(labeled))
             self._checkpoint(res, joined, fitted, sel_params)
             results.append(res)
             if self.on_round is not None:
@@ -324,19 +351,36 @@ class ActiveLearningLoop:
         return strategies.Inputs(outputs=outputs, sensors=sensors,
                                  embeddings=(lambda _pool: self._label_free_embeddings()) if sensors else None)
 
-    def _initial(self, n: int):
+    def _initial(self, n: int | None):
         """Round 0: the strategy's init step, seeded by the round-0 seed rule."""
-        sel = self.spec.select("init", self.train, n, [], self.params, fit_seed(self.config.seed, 0),
-                               self._inputs(None))
+        seed, inputs = fit_seed(self.config.seed, 0), self._inputs(None)
+        if self.cost_model is not None:
+            return list(self._select_cost("init", [], None, seed, inputs).ids)
+        sel = self.spec.select("init", self.train, n, [], self.params, seed, inputs)
         return list(sel.ids)
 
-    def _query(self, k: int, labeled: list[str], n: int, outputs):
+    def _query(self, k: int, labeled: list[str], n: int | None, outputs):
         """After round k: the strategy's query step on the unlabeled train clips (seed rule, round k + 1)."""
         inputs = self._inputs(outputs)
-        sel = self.spec.select("query", self.train, n, labeled, self.params, fit_seed(self.config.seed, k + 1),
-                               inputs)
+        seed = fit_seed(self.config.seed, k + 1)
+        if self.cost_model is not None:
+            sel = self._select_cost("query", labeled, self.config.schedule[k + 1], seed, inputs)
+        else:
+            sel = self.spec.select("query", self.train, n, labeled, self.params, seed, inputs)
         self._sel, self._sel_inputs = sel, inputs
         return sel
+
+    def _select_cost(self, step: str, labeled: list[str], fraction: float | None, seed: int, inputs):
+        """A round's selection under a schedule in frames, boxes or cost: :func:`select_cost_round`."""
+        return select_cost_round(self.spec, self.train, self.config, self.params, step, labeled, fraction, seed,
+                                 inputs, self.oracle)
+
+    def realised(self, labeled: list[str]) -> dict:
+        """What the labeled clips cost once labeled: clips, key frames and boxes (the Oracle's count)."""
+        if not labeled:
+            return {"clips": 0, "frames": 0, "boxes": 0}
+        return {"clips": len(labeled), "frames": int(self.train.clips.loc[labeled, "n_frames"].sum()),
+                "boxes": int(self.oracle.box_counts(labeled).sum())}
 
     def _rasters(self):
         if self.sensor_inputs is None:
@@ -367,12 +411,13 @@ class ActiveLearningLoop:
                 "selection_params": sel_params, "metrics": res.metrics, "eval_metrics": res.eval_metrics,
                 "rng": {"fit_seed": fit_seed(self.config.seed, res.round),
                         "selection_seed": fit_seed(self.config.seed, res.round + 1)},
-                "oracle_cost": self.oracle.cost, "tool_version": curation.__version__,
+                "oracle_cost": self.oracle.cost, "realised": res.realised, "tool_version": curation.__version__,
             }
             if res.next_ids:  # the next selection, with the inputs it read kept beside it (for verify)
                 write_manifest(os.path.join(tmp, "manifest.json"),
                                manifest_from_selection(self.train, self._sel, labeled=res.labeled,
-                                                       round=res.round + 1, budget=self.budgets[res.round + 1],
+                                                       round=res.round + 1,
+                                                       budget=self.budgets[res.round + 1],
                                                        base_dir=tmp, **self._keep_inputs(tmp)))
             atomic_write_json(os.path.join(tmp, "state.json"), state, indent=1)
 
@@ -390,6 +435,40 @@ class ActiveLearningLoop:
             got["embeddings_path"] = os.path.join(tmp, "embeddings.npy")
             np.save(got["embeddings_path"], inputs.embeddings(self.train), allow_pickle=False)
         return got
+
+
+def select_cost_round(spec, train: Pool, config: LoopConfig, params, step: str, labeled: list[str],
+                      fraction: float | None, seed: int, inputs, oracle=None):
+    """A round's selection under a schedule in frames, boxes or cost (docs/DESIGN.md §11).
+
+    The round's budget is its fraction of the train split's total cost less what the labeled clips
+    cost, and at least the cheapest candidate (one clip more each round). Frames and a constant or
+    CSV cost are known for every clip. Boxes: the labeled clips' realised boxes (``oracle``'s count)
+    plus the planner's estimate for the others; round 0 (``step`` init, ``fraction`` None: the
+    schedule's first), before any planner, is budgeted in key frames."""
+    from curation.cost import Budget, CostModel, select_within_budget
+    from curation.select.selection import Selection, candidate_ids
+
+    model = config.cost_model()
+    if step == "init" and model.unit == "boxes":
+        model = CostModel("frames")
+    cands = candidate_ids(train, labeled)
+    if not cands:  # everything is labeled (free clips, cost 0, can take all): nothing more to select
+        return Selection(ids=[], strategy=spec.name, params={"n": 0, "seed": int(seed)})
+    est = model.estimate(train, cands, inputs.outputs)
+    if not labeled:
+        spent = 0.0
+    elif model.unit == "boxes":
+        spent = float(oracle.box_counts(labeled).sum())
+    else:
+        spent = float(model.estimate(train, labeled).sum())
+    frac = config.schedule[0] if fraction is None else fraction
+    amount = max(frac * (spent + float(est.sum())) - spent, float(est.min()))
+    if model.integral:
+        amount = float(math.floor(amount + 0.5)) or 1.0
+    inputs.allow_fewer = True  # a schedule that ends at 1.0 takes whatever is left
+    return select_within_budget(spec, step, train, Budget(amount, model, config.cost_fill), labeled, params, seed,
+                                inputs)
 
 
 def run_loop(pool: Pool, planner, config: LoopConfig, out_dir: str, resume: bool = False, **kw) -> list[RoundResult]:

@@ -560,7 +560,16 @@ def _verify_loop(manifest: Manifest, pool, base_dir: str | None) -> tuple[bool, 
         inputs.embeddings = lambda _pool: emb
     cfg = manifest.params
     params = strat.make_params(**cfg)
-    init = strat.select("init", pool, len(first.labeled), [], params, fit_seed(int(cfg.get("seed", 0)), 0), inputs)
+    if cfg.get("budget_unit", "clips") != "clips":  # the initial set under the schedule's cost budget
+        import dataclasses
+
+        from curation.loop import LoopConfig, select_cost_round
+        names = {f.name for f in dataclasses.fields(LoopConfig)}
+        lc = LoopConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in cfg.items() if k in names})
+        init = select_cost_round(strat, pool, lc, params, "init", [], None, fit_seed(lc.seed, 0), inputs)
+    else:
+        init = strat.select("init", pool, len(first.labeled), [], params, fit_seed(int(cfg.get("seed", 0)), 0),
+                            inputs)
     if init.ids != list(first.labeled):
         return False, "the initial set differs from a re-run of the strategy's init step"
     want = list(first.labeled) + [c for _, part in rounds for c in part.ids]

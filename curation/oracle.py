@@ -141,7 +141,8 @@ class Oracle:
     """Hands out labels of a pool's clips and records what was paid for.
 
     ``free_splits``: splits whose labels are free (held-out evaluation). ``revealed``: the clip ids
-    paid for; ``cost``: their number (clips).
+    paid for; ``cost``: their number (clips); :meth:`box_counts`: the boxes they held (the realised
+    cost of a budget in boxes, docs/DESIGN.md §11).
     """
 
     def __init__(self, pool: Pool, free_splits=("val", "test")):
@@ -149,6 +150,7 @@ class Oracle:
         self.free_splits = frozenset(free_splits)
         self.revealed: set[str] = set()
         self._categories: dict[str, str] | None = None
+        self._boxes: dict[str, int] = {}  # boxes on each loaded clip's key frames
 
     @property
     def cost(self) -> int:
@@ -172,13 +174,25 @@ class Oracle:
 
     def labels(self, clip_ids) -> Labels:
         """Labels of revealed or free clips; raises LabelAccessError for any other clip."""
+        return self._load(self._check_paid(clip_ids))
+
+    def box_counts(self, clip_ids) -> pd.Series:
+        """The labeled boxes on each clip's key frames (int64, index clip_id, in the order given):
+        what labeling them cost in boxes. Revealed or free clips only, as :meth:`labels`."""
+        ids = self._check_paid(clip_ids)
+        missing = [c for c in dict.fromkeys(ids) if c not in self._boxes]
+        if missing:
+            self._load(missing)
+        return pd.Series([self._boxes[c] for c in ids], index=pd.Index(ids, name="clip_id"), dtype=np.int64)
+
+    def _check_paid(self, clip_ids) -> list[str]:
         ids = self._check_known(clip_ids)
         for c in ids:
             if c not in self.revealed and not self.is_free(c):
                 split = self.pool.clips.at[c, "split"]
                 raise LabelAccessError(f"clip {c} ({self.pool.clips.at[c, 'scene_name']}, split {split}) "
                                        f"has not been revealed; call Oracle.reveal first")
-        return self._load(ids)
+        return ids
 
     # ------------------------------------------------------------------ reading
     def _table(self, name: str) -> str:
@@ -238,6 +252,9 @@ class Oracle:
         fut_yaw = np.where(found, fut_yaw, 0.0)
         xy = to_ego_frame(trans[:, None, :2], ego_xy, eyaw)[:, 0]
         counts = np.bincount(pos, minlength=len(rows))
+        per_clip = np.add.reduceat(counts, np.r_[0, np.cumsum([pool.clips.at[c, "n_frames"] for c in clip_ids])[:-1]]) \
+            if len(clip_ids) else []
+        self._boxes.update(zip(clip_ids, (int(x) for x in per_clip), strict=True))
         return Labels(sample_token=tokens, offsets=np.concatenate([[0], np.cumsum(counts)]), cls=cls,
                       category=cat, instance=a_inst, xy=xy, size=size[:, [1, 0]], yaw=_wrap(gyaw - eyaw),
                       fut=fut, fut_mask=found, fut_yaw=fut_yaw, num_lidar_pts=nlp, translation=trans, rotation=rot,

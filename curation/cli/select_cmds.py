@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import math
+import os
 from typing import Annotated
 
 import typer
@@ -41,6 +42,28 @@ CostCsv = Annotated[str | None, typer.Option("--cost-csv", help="CSV of clip_id,
 CostConstant = Annotated[float | None, typer.Option("--cost-constant", help="The same cost for every clip, for --budget-unit cost.")]
 BoxScore = Annotated[float | None, typer.Option("--box-score", help="Detections from this score up count as boxes (--budget-unit boxes; default 0.5).")]
 CostFill = Annotated[str | None, typer.Option("--cost-fill", help="How the planning criteria fill a cost budget: ratio (score per unit cost, the default) or score (by score, skipping clips that do not fit).")]
+
+ScheduleUnit = Annotated[str, typer.Option("--budget-unit", help="Unit of the budget fractions: clips, or the train split's frames, boxes (the labeled clips' realised boxes plus the planner's estimate for the rest; round 0 in key frames) or cost (--cost-csv or --cost-constant).")]
+
+
+def loop_cost_fields(budget_unit: str = "clips", cost_csv: str | None = None, cost_constant: float | None = None,
+                     box_score: float | None = None, cost_fill: str | None = None) -> dict:
+    """The LoopConfig fields of ``--budget-unit`` and its options in ``loop``, ``curate`` and ``bench``
+    (none for clips, so a run in clips keeps its identity)."""
+    from curation import api
+
+    api.cost_budget(budget_unit, 1.0, cost_csv=cost_csv, cost_constant=cost_constant, box_score=box_score,
+                    fill=cost_fill)  # checks the combination
+    if budget_unit == "clips":
+        return {}
+    out = {"budget_unit": budget_unit, "cost_csv": cost_csv and os.path.abspath(cost_csv),
+           "cost_constant": cost_constant}
+    if box_score is not None:
+        out["box_score"] = box_score
+    if cost_fill is not None:
+        out["cost_fill"] = cost_fill
+    return out
+
 
 SCORE_FIELDS = ("clip_id", "DE", "SC", "AU", "DE_norm", "SC_norm", "AU_norm", "score", "rank")
 
