@@ -102,6 +102,7 @@ def main() -> None:
 
     from playwright.sync_api import sync_playwright
 
+    load_start = os.getloadavg()[0]
     t0 = time.perf_counter()
     proc, url = start_app(extra)
     prep = time.perf_counter() - t0
@@ -124,13 +125,14 @@ def main() -> None:
             browser.close()
     finally:
         stop(proc)
-    out = {"app_ready_s": round(prep, 1), "planner": a.planner or "lidar-bev", "cores": os.cpu_count(), "load_avg_1m": round(os.getloadavg()[0], 2),
+    out = {"app_ready_s": round(prep, 1), "planner": a.planner or "lidar-bev", "cores": os.cpu_count(),
+           "load_avg_1m_start": round(load_start, 2), "load_avg_1m": round(os.getloadavg()[0], 2),
            "notebooks": rows}
     if a.json:
         print(json.dumps(out))
         return
     print(f"activead app ready in {prep:.1f} s (first round cached or trained); {os.cpu_count()} cores, "
-          f"load average {os.getloadavg()[0]:.2f}")
+          f"load average {load_start:.2f} at the start, {os.getloadavg()[0]:.2f} at the end")
     print(f"{'notebook':<17}{'cold s':>8}{'warm s':>8}  target (warm)")
     for n, r in rows.items():
         tgt = r["target_s"]

@@ -265,7 +265,8 @@ def _(chosen, labeled, pool, viewer):
             oracle.reveal([chosen]) if chosen in set(labeled) else None
             labels = oracle.labels([chosen])
         viewer.show_clip(chosen, labels=labels)
-        view = mo.Html(f'<iframe src="{viewer.url}" style="width:100%;height:640px;border:0"></iframe>')
+        view = mo.Html(f'<iframe src="{viewer.url}" loading="lazy" '  # drawn once scrolled to
+                       'style="width:100%;height:640px;border:0"></iframe>')
     mo.vstack([mo.md(f"## Clip `{chosen}` ({pool.clips.loc[chosen, 'scene_name']})"),
                mo.hstack([view or mo.md("(the 3D view runs under `marimo run`)"),
                           mo.vstack([mo.md("**Legend**"), mo.Html(legend_html())])], widths=[4, 1])])

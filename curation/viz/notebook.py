@@ -160,7 +160,13 @@ def open_pool(dataroot: str | None, version: str | None, splits: str | None = No
             else:
                 _POOLS.move_to_end(key)
         if held is None:
+            import time
+
+            t0 = time.monotonic()
+            stderr(f"activead: reading the pool {root} ({ver}) for the notebooks ...")
             base = api.open_pool(root, ver, splits_abs, None, DEFAULT_TAU_C, build=False, progress=progress)
+            stderr(f"activead: pool read: {len(base)} clips in {time.monotonic() - t0:.1f} s (kept for every session "
+                   "while its files are unchanged)")
             held = (sig, {(None, float(DEFAULT_TAU_C)): base})
             with _POOLS_LOCK:
                 _POOLS[key] = held
@@ -283,7 +289,7 @@ def labeled_and_round(pool, labeled_manifest: str | None, force: bool = False) -
 
 
 def stderr(msg: str) -> None:
-    print(msg, file=sys.stderr)
+    print(msg, file=sys.stderr, flush=True)
 
 
 def covered_clips(pool, outputs, labeled=()) -> list[str]:

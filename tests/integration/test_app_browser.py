@@ -66,9 +66,10 @@ def test_activead_app_opens_on_the_home_with_the_pool_and_the_workflow_in_order(
     full = load_pool(root, version)
     pool = full.split("train")  # `activead app` works on the train split
     env = {**os.environ, "ACTIVEAD_HOME": str(tmp_path / "home")}
+    console = tmp_path / "console.txt"
     proc = subprocess.Popen([str(Path(sys.executable).parent / "activead"), "app", "--dataroot", root, "--version",
                              version, "--no-train"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True)
+                            stderr=open(console, "w"), text=True)
     try:
         url = None
         t_end = time.monotonic() + 120
@@ -99,6 +100,10 @@ def test_activead_app_opens_on_the_home_with_the_pool_and_the_workflow_in_order(
         assert [a.inner_text().split("·")[0].strip() for a in links.all()[:3]] == ["1", "2", "3"]
         links.first.click()  # the first step opens in the same app
         page.wait_for_selector("table.activead-allocation tbody tr", timeout=120_000)
+        # the server read the pool once, ahead, for every session (they are threads of one process)
+        held = _until(lambda: "pool held for the notebooks" in console.read_text(), 60)
+        assert held and f"({len(pool)} clips)" in console.read_text(), console.read_text()[-2000:]
+        assert console.read_text().count("reading the pool") == 1  # home and ego_diversity did not read it again
     finally:
         _stop(proc)
 
