@@ -147,15 +147,21 @@ def sample_pool(pool: Pool, max_train: int | None, max_val: int | None, seed: in
 class Benchmark:
     """Runs a preset's tasks (one loop per strategy and seed, the 100 % planner, the γ sweep).
 
-    ``jobs`` > 1 runs tasks in that many spawned processes (one torch thread each); the
-    ``planner_factory`` and ``sensor_inputs`` must then pickle (a module-level function or a
-    functools.partial, a bound method of a planner). The results do not depend on ``jobs``."""
+    ``jobs`` > 1 runs tasks in that many spawned processes (one torch thread each); ``engine="ray"``
+    runs them as Ray tasks (curation.engine.ray_bench: on the cluster at ``ray_address``, else on a
+    local instance with ``jobs`` CPUs); the ``planner_factory`` and ``sensor_inputs`` must then
+    pickle (a module-level function or a functools.partial, a bound method of a planner). The
+    results do not depend on ``jobs`` or ``engine``."""
 
     def __init__(self, pool: Pool, out_dir: str, preset: Preset, planner_factory, sensor_inputs=None,
-                 progress: bool = True, log=print, jobs: int = 1):
+                 progress: bool = True, log=print, jobs: int = 1, engine: str = "local",
+                 ray_address: str | None = None):
         if jobs < 1:
             raise ActiveADError(f"--jobs must be >= 1, got {jobs}")
         self.jobs = int(jobs)
+        self.engine, self.ray_address = ("ray" if ray_address else engine), ray_address  # the address implies ray
+        if self.engine not in ("local", "ray"):
+            raise ActiveADError(f"--engine must be local or ray, got '{engine}'")
         self.pool = sample_pool(pool, preset.max_train, preset.max_val, eval_splits=preset.eval_splits)
         self.out, self.preset, self.make_planner = os.path.abspath(out_dir), preset, planner_factory
         self.sensor_inputs, self.progress, self.log = sensor_inputs, progress, log
@@ -232,7 +238,10 @@ class Benchmark:
         for seed in self.preset.seeds:
             self._allocations(seed)
         todo = self.tasks()
-        if self.jobs == 1 or len(todo) <= 1:
+        if self.engine == "ray" and todo:  # Ray tasks (curation.engine.ray_bench); a local instance has --jobs CPUs
+            from curation.engine.ray_bench import run_on_ray
+            run_on_ray(self, todo, self.ray_address)
+        elif self.jobs == 1 or len(todo) <= 1:
             for task in todo:
                 self.log(f"[bench] start {_task_name(task)}")
                 self._finish(task, *self._timed(task))

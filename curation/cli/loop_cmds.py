@@ -12,6 +12,8 @@ import typer
 from curation import strategies
 from curation.cli.app import app
 from curation.cli.common import DataRoot, Splits, TauC, Version, open_pool
+from curation.cli.planner_cmds import Device, make_planner, planner_options
+from curation.cli.select_cmds import BoxScore, CostConstant, CostCsv, CostFill, ScheduleUnit, loop_cost_fields
 from curation.engine.cli import EngineOpt, RayAddressOpt
 from curation.errors import ActiveADError
 from curation.io import atomic_write_json
@@ -29,6 +31,9 @@ Beta = Annotated[float, typer.Option("--beta", help="Weight of Agent Uncertainty
 Resume = Annotated[bool, typer.Option("--resume", help="Continue a run in --out from its last finished round.")]
 EngineName = EngineOpt
 RayAddress = RayAddressOpt
+BenchEngine = Annotated[str, typer.Option(
+    "--engine", help="Where the benchmark's tasks run: local (this machine, --jobs processes) or ray (one Ray task "
+                     "each; a local Ray instance with --jobs CPUs unless --ray-address).")]
 
 
 def parse_schedule(text: str) -> tuple[float, ...]:
@@ -39,11 +44,6 @@ def parse_schedule(text: str) -> tuple[float, ...]:
     if not vals:
         raise ActiveADError("--schedule is empty")
     return vals
-
-
-def make_planner(name: str, epochs: int | None):
-    from curation.planner import get_planner
-    return get_planner(name, **({"epochs": epochs} if epochs else {}))
 
 
 def sensor_inputs_of(planner):
@@ -76,13 +76,16 @@ def loop(out: Annotated[str, typer.Option("--out", help="Run folder (rounds are 
          tau_c: TauC = DEFAULT_TAU_C, alpha: Alpha = 1.0, beta: Beta = 1.0, resume: Resume = False,
          dataroot: DataRoot = None, version: Version = None, splits: Splits = None,
          cache: Annotated[str | None, typer.Option("--cache", help="Share trained rounds between runs here.")] = None,
-         engine: EngineName = "local", ray_address: RayAddress = None):
+         engine: EngineName = "local", ray_address: RayAddress = None, device: Device = "auto",
+         budget_unit: ScheduleUnit = "clips", cost_csv: CostCsv = None, cost_constant: CostConstant = None,
+         box_score: BoxScore = None, cost_fill: CostFill = None):
     """Algorithm 1: train from scratch, predict on the unlabeled clips, select, per round."""
     from curation.loop import LoopConfig, run_loop
     cfg = LoopConfig(strategy, schedule=parse_schedule(schedule), seed=seed, gamma=gamma, tau_c=tau_c, alpha=alpha,
-                     beta=beta, planner=planner, planner_params={"epochs": epochs} if epochs else {})  # checked first
+                     beta=beta, planner=planner, planner_params=planner_options(epochs),
+                     **loop_cost_fields(budget_unit, cost_csv, cost_constant, box_score, cost_fill))  # checked first
+    p = make_planner(planner, **planner_options(epochs, device))  # the device is checked before the pool opens
     pool = open_pool(dataroot, version, splits, None, tau_c)
-    p = make_planner(planner, epochs)
     eng = make_engine(engine, ray_address)
     try:
         res = run_loop(pool, p, cfg, out, resume=resume, cache_dir=cache, sensor_inputs=sensor_inputs_of(p), engine=eng)
@@ -105,7 +108,9 @@ def curate(out: Annotated[str, typer.Option("--out", help="Manifest of every cli
            run_dir: Annotated[str | None, typer.Option("--run-dir", help="Where rounds are checkpointed (default: beside --out).")] = None,
            strategy: Annotated[str | None, typer.Option("--strategy", help="Registered strategy (default: the one that won on val, see `activead strategies`).")] = None,
            dataroot: DataRoot = None, version: Version = None, splits: Splits = None,
-           engine: EngineName = "local", ray_address: RayAddress = None):
+           engine: EngineName = "local", ray_address: RayAddress = None, device: Device = "auto",
+           budget_unit: ScheduleUnit = "clips", cost_csv: CostCsv = None, cost_constant: CostConstant = None,
+           box_score: BoxScore = None, cost_fill: CostFill = None):
     """The main job of a data lead: the selection schedule on the pool (by default the strategy
     that won the benchmark on val), ending in the manifest of every clip to label, with a summary
     of what was chosen and why."""
@@ -117,14 +122,15 @@ def curate(out: Annotated[str, typer.Option("--out", help="Manifest of every cli
         raise ActiveADError(f"--budget must be in (0, 1], got {budget}")
     schedule = tuple(round(budget * (i + 1) / rounds, 6) for i in range(rounds))
     cfg = L.LoopConfig(chosen, schedule=schedule, seed=seed, gamma=gamma, tau_c=tau_c, alpha=alpha, beta=beta,
-                       planner=planner, planner_params={"epochs": epochs} if epochs else {})  # checked first
+                       planner=planner, planner_params=planner_options(epochs),
+                       **loop_cost_fields(budget_unit, cost_csv, cost_constant, box_score, cost_fill))  # checked first
+    p = make_planner(planner, **planner_options(epochs, device))
     pool = open_pool(dataroot, version, splits, None, tau_c)
     n_train = len(pool.split(cfg.train_split))
     n_label = L.budgets(n_train, (budget,))[0]
     if rounds > n_label:  # rounds capped by the clips to label, before anything trains
         raise ActiveADError(f"--rounds {rounds}: the budget {budget:g} of {n_train} {cfg.train_split} clips is "
                             f"{n_label} clip(s), so at most {n_label} round(s)")
-    p = make_planner(planner, epochs)
     run_dir = run_dir or os.path.splitext(os.path.abspath(out))[0] + ".run"
     eng = make_engine(engine, ray_address)
     try:
@@ -167,7 +173,10 @@ def bench(out: Annotated[str, typer.Option("--out", help="Benchmark folder (resu
           strategies: Annotated[str | None, typer.Option("--strategies", help="Comma-separated strategies (preset default if unset).")] = None,
           budgets_: Annotated[str | None, typer.Option("--budgets", help="Comma-separated budgets, fractions of the train split in (0, 1] (preset default if unset).")] = None,
           eval_split: Annotated[str | None, typer.Option("--eval-split", help="Comma-separated held-out splits to evaluate every round (default: val,test, those the pool has; the first is the loop's primary).")] = None,
-          dataroot: DataRoot = None, version: Version = None, splits: Splits = None):
+          dataroot: DataRoot = None, version: Version = None, splits: Splits = None,
+          engine: BenchEngine = "local", ray_address: RayAddress = None, device: Device = "auto",
+          budget_unit: ScheduleUnit = "clips", cost_csv: CostCsv = None, cost_constant: CostConstant = None,
+          box_score: BoxScore = None, cost_fill: CostFill = None):
     """Every strategy × budget × seed, the 100% planner, the γ sweep; writes results.parquet and REPORT.md."""
     import functools
     from dataclasses import replace
@@ -186,6 +195,10 @@ def bench(out: Annotated[str, typer.Option("--out", help="Benchmark folder (resu
         pr = replace(pr, strategies=B.parse_strategies(strategies))
     if budgets_:
         pr = replace(pr, budgets=B.parse_fractions(budgets_))
+    if budget_unit != "clips" or cost_csv or cost_constant or box_score is not None or cost_fill:
+        pr = replace(pr, cost=loop_cost_fields(budget_unit, cost_csv, cost_constant, box_score, cost_fill))
+    options = {**pr.planner_params, **planner_options(device=device)}  # the planner config of every task
+    probe = make_planner(pr.planner, **options)  # a bad --device or planner option: one line, before the pool opens
     pool = open_pool(dataroot, version, splits, None, DEFAULT_TAU_C)
     if eval_split:
         pr = replace(pr, eval_splits=B.parse_eval_splits(eval_split, pool))
@@ -193,10 +206,9 @@ def bench(out: Annotated[str, typer.Option("--out", help="Benchmark folder (resu
         have = set(pool.clips.split.dropna())
         pr = replace(pr, eval_splits=B.parse_eval_splits(",".join(e for e in pr.eval_splits if e in have)
                                                          or ",".join(pr.eval_splits), pool))
-    probe = make_planner(pr.planner, pr.planner_params.get("epochs"))
     t0 = time.perf_counter()
-    b = B.Benchmark(pool, out, pr, functools.partial(make_planner, pr.planner, pr.planner_params.get("epochs")),
-                    sensor_inputs=sensor_inputs_of(probe), jobs=jobs)
+    b = B.Benchmark(pool, out, pr, functools.partial(make_planner, pr.planner, **options),
+                    sensor_inputs=sensor_inputs_of(probe), jobs=jobs, engine=engine, ray_address=ray_address)
     with run_folder_lock(b.out):  # one benchmark at a time in a folder
         if report_only:  # no training; rows of a metric kernel that is missing come from the saved plans
             b.fill_evaluations()
@@ -217,7 +229,8 @@ def bench(out: Annotated[str, typer.Option("--out", help="Benchmark folder (resu
             charts.append(path)
     except ImportError:
         pass
-    header = (f"preset `{preset}`, planner `{pr.planner}` {pr.planner_params}, seeds {list(pr.seeds)}, jobs {jobs}, "
+    header = (f"preset `{preset}`, planner `{pr.planner}` {pr.planner_params}, device {device}, seeds {list(pr.seeds)}, "
+              f"engine {b.engine}, jobs {jobs}, "
               f"strategies {list(pr.strategies)}, budgets {list(pr.budgets)}, "
               f"{len(b.pool.split('train'))} train clips, evaluated on "
               + " and ".join(f"{len(b.pool.split(e))} {e}" for e in pr.eval_splits) + " clips "

@@ -172,6 +172,25 @@ def _join(ray, address: str, timeout_s: float, kw: dict) -> None:
                           f"and pass the address it prints") from None
 
 
+def connect(ray, address: str | None, num_cpus: int | None = None, verbose: bool = False,
+            connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S,
+            join_timeout_s: float = DEFAULT_JOIN_TIMEOUT_S) -> bool:
+    """Join the Ray cluster at ``address`` (an EngineError naming it when unreachable), else start a
+    local instance with ``num_cpus`` CPUs (default: this machine's), no dashboard. Returns True when
+    this call started or joined Ray (the caller then calls ``ray.shutdown()``), False when this
+    process was already connected."""
+    if address:
+        check_reachable(address, connect_timeout_s)
+    if ray.is_initialized():
+        return False
+    kw = dict(logging_level=logging.INFO if verbose else logging.WARNING, log_to_driver=verbose)
+    if address:
+        _join(ray, address, join_timeout_s, kw)
+    else:
+        ray.init(num_cpus=int(num_cpus or os.cpu_count() or 1), include_dashboard=False, **kw)
+    return True
+
+
 def _domain_error(e: BaseException) -> ActiveADError | None:
     """A fresh copy of the first ActiveADError raised by a worker, found through Ray's wrappers
     (RayTaskError.cause, __cause__, __context__); None if there is none."""
@@ -230,16 +249,7 @@ class RayEngine:
         self.max_restarts, self.max_task_retries = int(max_restarts), int(max_task_retries)
         self.pool_transport = pool_transport
         t0 = time.perf_counter()
-        self._owns = False
-        if address:
-            check_reachable(address, connect_timeout_s)
-        if not ray.is_initialized():
-            kw = dict(logging_level=logging.INFO if verbose else logging.WARNING, log_to_driver=verbose)
-            if address:
-                _join(ray, address, join_timeout_s, kw)
-            else:
-                ray.init(num_cpus=int(num_cpus or os.cpu_count() or 1), include_dashboard=False, **kw)
-            self._owns = True
+        self._owns = connect(ray, address, num_cpus, verbose, connect_timeout_s, join_timeout_s)
         self.startup_s = time.perf_counter() - t0
         ctx = ray.data.DataContext.get_current()
         ctx.enable_progress_bars = False
@@ -383,5 +393,5 @@ def default_num_cpus() -> int:
     return max(1, os.cpu_count() or 1)
 
 
-__all__ = ["PredictWorker", "RayEngine", "ScoreWorker", "check_reachable", "default_num_cpus",
+__all__ = ["PredictWorker", "RayEngine", "ScoreWorker", "check_reachable", "connect", "default_num_cpus",
            "parse_address"]
