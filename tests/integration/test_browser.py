@@ -105,6 +105,17 @@ def _library_allocation(pool, n0: int, gamma: float) -> dict[str, tuple[int, int
     return {f"{r.subset}/{r.category}": (int(r.available), int(r.quota), int(r.picked)) for r in a.itertuples()}
 
 
+def _until_cells(page, texts, timeout: float = 30.0) -> bool:
+    """True once every text in ``texts`` is a cell of a table on the page."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        shown = set(page.get_by_role("cell").all_inner_texts())
+        if all(t in shown for t in texts):
+            return True
+        time.sleep(0.5)
+    return False
+
+
 def test_ego_diversity_app_gamma_slider_changes_allocation(dataset, browser_context):
     from curation.pool import load_pool
     from curation.viz.notebook import budget_from_fraction
@@ -144,6 +155,18 @@ def test_ego_diversity_app_gamma_slider_changes_allocation(dataset, browser_cont
         page.screenshot(path=str(ARTIFACTS / "ego_diversity_gamma1.png"), full_page=True)
         assert shown == after, f"page shows {shown}, the library says {after} for γ = 1"
         assert re.search(r"γ = 1\b", page.content()), "γ = 1 not shown in the page"
+
+        # the picked clips' table shows rounded speeds (2 decimals); the manifest keeps full precision
+        from curation.viz import notebook as nb
+
+        sel = nb.select_by_command(pool, "ego-diversity", n0, gamma=1.0, seed=0)
+        speeds = nb.selected_table(pool, sel.ids)["avg_speed"].to_numpy()
+        long = [v for v in speeds if repr(float(v)) != f"{v:.2f}"]
+        assert long, "test pool: every speed already has 2 decimals"
+        page.get_by_role("heading", name="Picked clips").scroll_into_view_if_needed()
+        cells = _until_cells(page, [f"{v:.2f}" for v in speeds])
+        assert cells, f"picked table does not show {[f'{v:.2f}' for v in speeds]}"
+        assert all(page.get_by_text(repr(float(v)), exact=True).count() == 0 for v in long)
     finally:
         proc.terminate()
         try:
