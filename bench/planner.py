@@ -5,8 +5,10 @@
     .venv/bin/python bench/planner.py --out P.json --curve-budgets 0.1,1.0 --curve-steps 250,500,1000,2000
     .venv/bin/python bench/planner.py --builder --out /tmp/p.json --epochs 1                # tests/builder.py's pool
 
-Planners (``--planners``): constant-velocity, ego-mlp, lidar-bev, agent-bev and agent-bev-nolabels
-(agent-bev trained with the plan loss only, ``labels: false``: no boxes or agent futures revealed).
+Planners (``--planners``): constant-velocity, ego-mlp, lidar-bev, agent-bev, and lidar-bev-nolabels /
+agent-bev-nolabels (trained with the plan loss only, ``labels: false``: no boxes or agent futures
+revealed), and lidar-bev-free (``plan_unlabeled: true``: the plan loss also on the unlabeled train
+clips, whose recorded trajectories cost nothing; boxes only for the budget's clips).
 Budgets are fractions of the train split: 1.0 is every clip, below it a random choice of
 round(b · n) clips (``random_selection`` with the row's seed). Each (planner, budget, seed) trains
 once (fit seed = seed) and is evaluated on every ``--eval-splits`` split; the JSON
@@ -37,6 +39,8 @@ VARIANTS = {
     "lidar-bev": ("lidar-bev", {}),
     "agent-bev": ("agent-bev", {}),
     "agent-bev-nolabels": ("agent-bev", {"labels": False}),
+    "lidar-bev-nolabels": ("lidar-bev", {"labels": False}),
+    "lidar-bev-free": ("lidar-bev", {"plan_unlabeled": True}),
 }
 LEARNED_EPOCHS = ("lidar-bev", "agent-bev")    # the planners --epochs applies to
 METRICS = [f"{m}_{h}" for m in ("L2", "col") for h in ("1s", "2s", "3s", "avg")]
@@ -111,7 +115,8 @@ def run_one(pool, name: str, budget: float, seed: int, splits: list[str], args, 
         o = fitted.predict(sp, sp.clip_ids)
         dt = time.perf_counter() - t0
         res = evaluate(sp, o, Oracle(pool).labels(sp.clip_ids))
-        rows.append({"planner": reg, "labels": labels, "budget": float(budget), "seed": int(seed),
+        rows.append({"planner": reg, "labels": labels, "plan_unlabeled": bool(getattr(cfg, "plan_unlabeled", False)),
+                     "budget": float(budget), "seed": int(seed),
                      "eval_split": sp_name, **metric_row(res), "train_s": round(train_s, 1),
                      "steps": int(hist[-1]["steps"]) if hist and "steps" in hist[-1] else None,
                      "infer_fps": round(o.n_frames / max(dt, 1e-9), 1), "clips": len(ids), "paid": oracle.cost,
@@ -120,14 +125,16 @@ def run_one(pool, name: str, budget: float, seed: int, splits: list[str], args, 
 
 
 def row_key(r: dict) -> tuple:
-    return (r["planner"], bool(r["labels"]), float(r["budget"]), int(r["seed"]), r["eval_split"])
+    return (r["planner"], bool(r["labels"]), bool(r.get("plan_unlabeled", False)), float(r["budget"]),
+            int(r["seed"]), r["eval_split"])
 
 
 def print_table(rows: list[dict]) -> None:
     print(f"{'planner':<20}{'labels':>7}{'budget':>7}{'seed':>5}{'split':>6}" + "".join(f"{m:>8}" for m in METRICS)
           + f"{'train s':>9}{'fps':>8}")
     for r in sorted(rows, key=lambda r: (r["eval_split"], -r["budget"], r["planner"], not r["labels"], r["seed"])):
-        print(f"{r['planner']:<20}{str(r['labels']):>7}{r['budget']:>7.2f}{r['seed']:>5}{r['eval_split']:>6}"
+        name = r["planner"] + ("+free" if r.get("plan_unlabeled") else "")
+        print(f"{name:<20}{str(r['labels']):>7}{r['budget']:>7.2f}{r['seed']:>5}{r['eval_split']:>6}"
               + "".join(f"{r[m]:>8.3f}" for m in METRICS) + f"{r['train_s']:>9.1f}{r['infer_fps']:>8.0f}")
 
 
@@ -136,14 +143,16 @@ def markdown_table(rows: list[dict]) -> str:
     import numpy as np
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
-        groups.setdefault((r["eval_split"], -r["budget"], r["planner"], not r["labels"]), []).append(r)
-    out = ["| split | planner | labels | budget | n | " + " | ".join(METRICS) + " | train s | infer frames/s |",
-           "|---|---|---|---|---|" + "---|" * (len(METRICS) + 2)]
+        groups.setdefault((r["eval_split"], -r["budget"], r["planner"], not r["labels"],
+                           bool(r.get("plan_unlabeled", False))), []).append(r)
+    out = ["| split | planner | labels | free trajectories | budget | n | " + " | ".join(METRICS) + " | train s | infer frames/s |",
+           "|---|---|---|---|---|---|" + "---|" * (len(METRICS) + 2)]
     for key in sorted(groups):
         g = groups[key]
         r = g[0]
         cells = [f"{np.mean([x[m] for x in g]):.3f}" for m in METRICS]
-        out.append(f"| {r['eval_split']} | {r['planner']} | {str(r['labels']).lower()} | {r['budget']:.0%} | {len(g)} | "
+        out.append(f"| {r['eval_split']} | {r['planner']} | {str(r['labels']).lower()} | "
+                   f"{str(bool(r.get('plan_unlabeled', False))).lower()} | {r['budget']:.0%} | {len(g)} | "
                    + " | ".join(cells) + f" | {np.mean([x['train_s'] for x in g]):.0f} | "
                    f"{np.mean([x['infer_fps'] for x in g]):,.0f} |")
     return "\n".join(out)
@@ -199,8 +208,9 @@ def main() -> None:
         for name in parse_list(args.planners):
             reg, params = VARIANTS[name]
             labels = reg in LEARNED_EPOCHS and params.get("labels", True)
+            free = bool(params.get("plan_unlabeled", False))
             for seed in parse_list(args.seeds, int):
-                if all((reg, labels, budget, seed, s) in have for s in splits):
+                if all((reg, labels, free, budget, seed, s) in have for s in splits):
                     continue
                 rows, _ = run_one(pool, name, budget, seed, splits, args)
                 data["rows"] = [r for r in data["rows"] if row_key(r) not in {row_key(x) for x in rows}] + rows

@@ -4,7 +4,9 @@ Training reads boxes and agent futures only through the Oracle (``reveal``) and 
 trajectory from the Pool. Losses: CenterNet focal loss on per-class centre heatmaps, L1 on box
 offset / log size / yaw, winner-takes-all L1 + cross-entropy over K motion modes, L1 on the plan
 of the recorded command (VAD's convention); with ``labels=False`` only the plan loss (nothing is
-revealed). AdamW, cosine schedule over max(epochs × batches, min_steps) optimiser steps, lr 2e-3,
+revealed). With ``plan_unlabeled=True`` the plan loss also reads every unlabeled clip of the pool
+given to ``fit`` that shares a split with the labeled ones: a recorded ego trajectory costs no
+annotation, so only the perception losses are limited to the labeled clips (DESIGN.md §5). AdamW, cosine schedule over max(epochs × batches, min_steps) optimiser steps, lr 2e-3,
 weight decay 0.01. ``device`` auto | cpu | cuda (auto: CUDA when present); checkpoints hold CPU
 tensors and no device.
 """
@@ -60,6 +62,7 @@ class LidarBEVConfig:
     history: int = 2
     min_steps: int = 0             # optimiser steps at least (steps = max(epochs × batches, min_steps))
     labels: bool = True            # False: the plan loss only, no boxes or agent futures revealed
+    plan_unlabeled: bool = False   # True: the plan loss on the unlabeled clips too (their trajectories are free)
     device: str = "auto"           # auto | cpu | cuda (run time only; not saved in checkpoints)
 
     #: what a checkpoint's config may hold (curation.planner.checked_config), inclusive
@@ -139,14 +142,20 @@ def plan_loss(out: dict, batch: dict) -> torch.Tensor:
 
 
 def losses(out: dict, batch: dict, modes: int, agent_heads, labels: bool = True) -> dict[str, torch.Tensor]:
+    """The training losses of a batch; ``batch["labeled"]`` (B,) float, where present, limits the
+    heatmap loss to labeled frames (unlabeled frames carry no agents, so the other agent losses
+    skip them already)."""
     if not labels:
         l_plan = plan_loss(out, batch)
         return {"total": l_plan, "plan": l_plan}
     heat_t = batch["heat"].float() / 255.0
     p = torch.sigmoid(out["heat"]).clamp(1e-4, 1 - 1e-4)
     pos = heat_t >= 0.999
-    n_pos = pos.sum().clamp(min=1)
-    focal = -(torch.where(pos, (1 - p) ** 2 * torch.log(p), (1 - heat_t) ** 4 * p ** 2 * torch.log(1 - p))).sum() / n_pos
+    per = torch.where(pos, (1 - p) ** 2 * torch.log(p), (1 - heat_t) ** 4 * p ** 2 * torch.log(1 - p))
+    if "labeled" in batch:
+        w = batch["labeled"][:, None, None, None]
+        per, pos = per * w, pos & (w > 0)
+    focal = -per.sum() / pos.sum().clamp(min=1)
     valid = (batch["cls"] >= 0).float()                                  # (B, A)
     nv = valid.sum().clamp(min=1)
     heads = agent_heads(gather_cells(out["feat"], batch["cell"]))        # at the agents' cells
@@ -163,6 +172,15 @@ def losses(out: dict, batch: dict, modes: int, agent_heads, labels: bool = True)
     l_plan = plan_loss(out, batch)
     total = focal + l_box + 0.2 * l_mot + 0.5 * l_cls + l_plan
     return {"total": total, "heat": focal, "box": l_box, "motion": l_mot, "mode": l_cls, "plan": l_plan}
+
+
+def unlabeled_same_split(pool: Pool, labeled_ids) -> list[str]:
+    """The clips of ``pool`` (pool order) not in ``labeled_ids`` whose split is one of the labeled
+    clips' splits: the clips whose recorded trajectories ``plan_unlabeled`` trains on (never a val
+    or test clip when the labeled clips are train clips)."""
+    labeled = set(labeled_ids)
+    splits = set(pool.clips.loc[list(labeled), "split"]) if labeled else set()
+    return [c for c, s in zip(pool.clip_ids, pool.clips["split"]) if c not in labeled and s in splits]
 
 
 # ----------------------------------------------------------------------------- planner
@@ -328,8 +346,19 @@ class LidarBEVPlanner:
             targets = build_targets(labels.take(lrows), cfg)          # frames in this pool's order
         else:
             targets = empty_targets(len(rows), cfg)
+        labeled = np.ones(len(rows), np.float32)
+        free = unlabeled_same_split(pool, ids) if cfg.plan_unlabeled else []
+        if free:                                                       # their frames after the labeled ones
+            ids = ids + free
+            frows = pool.frame_rows(free)
+            targets = {k: np.concatenate([v, e]) for (k, v), e in
+                       zip(targets.items(), empty_targets(len(frows), cfg).values())}
+            rows = np.concatenate([rows, frows])
+            labeled = np.concatenate([labeled, np.zeros(len(frows), np.float32)])
         bev = torch.from_numpy(load_bev(pool, ids, cfg.bev, progress=progress))
         tg = {k: torch.from_numpy(v) for k, v in targets.items()}
+        if free:
+            tg["labeled"] = torch.from_numpy(labeled)
         tg["ego"] = torch.from_numpy(ego_state(pool, rows))
         tg["cmd"] = torch.from_numpy(pool.command_index[rows].astype(np.int64))
         tg["ego_fut"] = torch.from_numpy(pool.ego_fut[rows].astype(np.float32))

@@ -81,3 +81,36 @@ def test_lidar_bev_on_a_split_pool_with_the_full_pools_oracle(pool):
     assert oracle.cost == len(train)
     val = pool.split("val")
     assert fitted.predict(val, val.clip_ids).n_frames == len(val.frames)
+
+
+def test_plan_unlabeled_trains_on_free_trajectories_of_the_same_split_only(pool):
+    """``plan_unlabeled``: the unlabeled clips of the labeled clips' split feed the plan loss (more
+    samples per epoch, a different net), nothing more is revealed, and no val clip is read."""
+    from model.lidar_bev import losses, unlabeled_same_split
+    train_ids = list(pool.split("train").clip_ids)
+    labeled = train_ids[:1]
+    free = unlabeled_same_split(pool, labeled)
+    assert free == train_ids[1:] and not set(free) & set(pool.split("val").clip_ids)
+    assert unlabeled_same_split(pool, []) == []
+    oracle = Oracle(pool)
+    a = LidarBEVPlanner(epochs=1, frame_stride=1, plan_unlabeled=True).fit(pool, labeled, oracle, seed=0)
+    assert oracle.revealed == set(labeled)
+    b = LidarBEVPlanner(epochs=1, frame_stride=1).fit(pool, labeled, Oracle(pool), seed=0)
+    n_all = int(pool.clips.loc[train_ids, "n_frames"].sum())
+    assert a.history[0]["samples"] == n_all > b.history[0]["samples"]
+    # the heatmap loss ignores unlabeled frames: a batch of one labeled and one unlabeled frame
+    # gives the heat loss of the labeled frame alone
+    torch.manual_seed(0)
+    out = {"heat": torch.randn(2, 3, 4, 4), "feat": torch.randn(2, 16, 4, 4), "plan": torch.zeros(2, 3, 6, 2)}
+    heat = torch.zeros(2, 3, 4, 4, dtype=torch.uint8)
+    heat[0, 0, 1, 1] = 255
+    heat[1, 1, 2, 2] = 255
+    batch = {"heat": heat, "cls": torch.full((2, 4), -1), "cell": torch.zeros(2, 4, dtype=torch.int64),
+             "off": torch.zeros(2, 4, 2), "size": torch.zeros(2, 4, 2), "yaw": torch.zeros(2, 4, 2),
+             "mot": torch.zeros(2, 4, 6, 2), "mmask": torch.zeros(2, 4, 6), "cmd": torch.zeros(2, dtype=torch.int64),
+             "ego_fut": torch.zeros(2, 6, 2), "ego_mask": torch.ones(2, 6), "labeled": torch.tensor([1.0, 0.0])}
+    net = LidarBEVPlanner().make_net(LidarBEVPlanner().config)
+    both = losses(out, batch, 6, net.agent_heads)["heat"]
+    one = {k: v[:1] for k, v in batch.items() if k != "labeled"}
+    alone = losses({k: v[:1] for k, v in out.items()}, one, 6, net.agent_heads)["heat"]
+    torch.testing.assert_close(both, alone)

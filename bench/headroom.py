@@ -1,0 +1,185 @@
+"""How much can labels buy the planner at all? An upper bound on the default pool.
+
+    .venv/bin/python bench/headroom.py --out bench/results/2026-12-16/headroom.json
+    .venv/bin/python bench/headroom.py --out /tmp/h.json --seeds 0 --steps 500 --eval-splits val
+
+Trains three small plan heads on every train clip, with the same optimiser, steps and seed, and
+evaluates each on val and test with VAD's metric and the geometric one:
+
+- ``ego``: the ego state only (speed, acceleration, yaw rate, command; what the ego-MLP sees);
+- ``gt-boxes``: plus the ground-truth boxes of the ``--agents`` nearest agents of the frame
+  (centre, log size, yaw, class): perfect detection, for every clip;
+- ``gt-boxes+velocity``: plus each agent's velocity (its displacement to the next key frame / 0.5 s,
+  what a tracker or two LiDAR sweeps estimate);
+- ``gt-boxes+futures``: plus the agents' ground-truth futures (6 × 2 m): perfect detection and
+  perfect motion prediction.
+
+Each agent is encoded by a shared MLP with the ego state, max-pooled over agents (DeepSets), and
+concatenated with the ego state; the head predicts residuals (3 commands × 6 × 2 m) on constant
+velocity, with L1 on the recorded command's plan as every built-in planner does. The gap between
+``ego`` and ``gt-boxes+futures`` bounds what any perception labels can change in this planner
+family's plans on this pool, whatever clips are labeled. Writes
+``{"rows": [{"model", "seed", "eval_split", "metric", "L2_1s", .., "L2_avg", "col_1s", .., "col_avg",
+"L2_by_category": {S, L, R, O}, "frames", "train_s"}], "config": {...}}`` atomically and prints the
+table (median over seeds where there are several).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+MODELS = ("ego", "gt-boxes", "gt-boxes+velocity", "gt-boxes+futures")
+AGENT_DIM = 2 + 2 + 2 + 3 + 2 + 12 + 6  # xy, log size, sin/cos yaw, class, velocity, future (6 × 2), its mask
+VELOCITY = slice(9, 11)                  # the columns ``gt-boxes`` does not see
+FUTURE = slice(11, AGENT_DIM)            # the columns only ``gt-boxes+futures`` sees
+
+
+def agent_features(labels, lrows: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Ground-truth agents of frames ``lrows`` of ``labels`` -> (F, n, AGENT_DIM) float32 features of
+    the n nearest (by centre distance, ego frame) and their (F, n) bool mask."""
+    A = np.zeros((len(lrows), n, AGENT_DIM), np.float32)
+    M = np.zeros((len(lrows), n), bool)
+    for i, lr in enumerate(lrows):
+        s, e = labels.offsets[lr], labels.offsets[lr + 1]
+        a = s + np.argsort(np.hypot(labels.xy[s:e, 0], labels.xy[s:e, 1]), kind="stable")[:n]
+        k = len(a)
+        fut = (labels.fut[a] - labels.xy[a][:, None]) * labels.fut_mask[a][..., None]
+        vel = fut[:, 0] / 0.5
+        A[i, :k] = np.concatenate([labels.xy[a] / 30.0, np.log(np.maximum(labels.size[a], 0.1)),
+                                   np.stack([np.sin(labels.yaw[a]), np.cos(labels.yaw[a])], -1),
+                                   np.eye(3)[labels.cls[a]], vel / 10.0, fut.reshape(k, 12) / 10.0,
+                                   labels.fut_mask[a]], -1)
+        M[i, :k] = True
+    return A, M
+
+
+def split_data(pool, oracle, split: str, n_agents: int) -> dict:
+    from model.common import ego_state
+    ids = list(pool.split(split).clip_ids)
+    rows = pool.frame_rows(ids)
+    labels = oracle.reveal(ids)
+    lrows = labels.rows_for_tokens(pool.frames["sample_token"].to_numpy(dtype=str)[rows])
+    A, M = agent_features(labels, lrows, n_agents)
+    return {"rows": rows, "labels": labels, "ego": ego_state(pool, rows), "A": A, "M": M}
+
+
+def make_net(model: str):
+    import torch
+    from torch import nn
+
+    from model.common import TIMES
+
+    class Head(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.agents = model != "ego"
+            self.hide = {"gt-boxes": VELOCITY.start, "gt-boxes+velocity": FUTURE.start}.get(model, AGENT_DIM)
+            self.enc = nn.Sequential(nn.Linear(AGENT_DIM + 6, 64), nn.ReLU(), nn.Linear(64, 64))
+            self.head = nn.Sequential(nn.Linear(6 + (64 if self.agents else 0), 128), nn.ReLU(),
+                                      nn.Linear(128, 128), nn.ReLU(), nn.Linear(128, 36))
+            self.register_buffer("times", torch.as_tensor(TIMES, dtype=torch.float32), persistent=False)
+
+        def forward(self, ego, A, M):
+            x = ego
+            if self.agents:
+                A = torch.cat([A[..., :self.hide], torch.zeros_like(A[..., self.hide:])], -1)
+                h = self.enc(torch.cat([A, ego[:, None].expand(-1, A.shape[1], -1)], -1))
+                h = h.masked_fill(~M[..., None], -1e4).max(1).values
+                x = torch.cat([ego, torch.where(M.any(1, keepdim=True), h, torch.zeros_like(h))], -1)
+            cv = (ego[:, 0] * 10.0)[:, None] * self.times[None]
+            base = torch.stack([cv, torch.zeros_like(cv)], -1)[:, None].expand(-1, 3, -1, -1)
+            return base + self.head(x).view(-1, 3, 6, 2)
+
+    return Head()
+
+
+def train(pool, data: dict, model: str, seed: int, steps: int, batch: int = 256, lr: float = 2e-3):
+    import torch
+
+    from model.common import seed_everything
+    seed_everything(seed)
+    rows = data["rows"]
+    T = torch.from_numpy
+    ego, A, M = T(data["ego"]), T(data["A"]), T(data["M"])
+    y = T(pool.ego_fut[rows].astype(np.float32))
+    m = T(pool.ego_fut_mask[rows].astype(np.float32))
+    cmd = T(pool.command_index[rows].astype(np.int64))
+    net = make_net(model)
+    opt = torch.optim.AdamW(net.parameters(), lr, weight_decay=0.01)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    g = torch.Generator().manual_seed(int(seed))
+    for _ in range(steps):
+        b = torch.randint(0, len(rows), (batch,), generator=g)
+        p = net(ego[b], A[b], M[b])[torch.arange(batch), cmd[b]]
+        loss = ((p - y[b]).abs().sum(-1) * m[b]).sum() / m[b].sum().clamp(min=1)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+    return net.eval()
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--steps", type=int, default=4000)
+    ap.add_argument("--agents", type=int, default=16)
+    ap.add_argument("--eval-splits", default="val,test")
+    ap.add_argument("--models", default=",".join(MODELS))
+    args = ap.parse_args(argv)
+    import torch
+
+    from curation.api import open_pool
+    from curation.metrics import evaluate
+    from curation.oracle import Oracle
+    from curation.pool.writer import atomic_write_json
+    from model.common import outputs_for_rows, set_threads
+    set_threads()
+    models = [m for m in args.models.split(",") if m]
+    bad = [m for m in models if m not in MODELS]
+    if bad:
+        raise SystemExit(f"--models: unknown model '{bad[0]}' (choose from {', '.join(MODELS)})")
+    pool = open_pool()
+    oracle = Oracle(pool)
+    train_data = split_data(pool, oracle, "train", args.agents)
+    evals = {s: split_data(pool, oracle, s, args.agents) for s in args.eval_splits.split(",") if s}
+    rows = []
+    for seed in [int(s) for s in args.seeds.split(",")]:
+        for model in models:
+            t0 = time.perf_counter()
+            net = train(pool, train_data, model, seed, args.steps)
+            train_s = time.perf_counter() - t0
+            for split, d in evals.items():
+                with torch.no_grad():
+                    plan = net(*(torch.from_numpy(d[k]) for k in ("ego", "A", "M"))).numpy().astype(np.float64)
+                out = outputs_for_rows(pool, d["rows"], plan)
+                for metric in ("vad", "geometric"):
+                    r = evaluate(pool, out, d["labels"], metric=metric)
+                    rows.append({"model": model, "seed": seed, "eval_split": split, "metric": metric,
+                                 **{f"L2_{h}": r["L2"][h] for h in ("1s", "2s", "3s", "avg")},
+                                 **{f"col_{h}": r["collision"][h] for h in ("1s", "2s", "3s", "avg")},
+                                 "L2_by_category": {k: v["L2"]["avg"] for k, v in r["by_category"].items()},
+                                 "frames": r["frames"], "train_s": round(train_s, 1)})
+                    print(f"seed {seed} {model:17s} {split:4s} {metric:9s} L2 {r['L2']['avg']:.4f} m  "
+                          f"col {r['collision']['avg']:.3f} %  ({train_s:.0f} s)", flush=True)
+            atomic_write_json(args.out, {"rows": rows, "config": vars(args)}, indent=1)
+    import pandas as pd
+    df = pd.DataFrame(rows)
+    tab = df.groupby(["eval_split", "metric", "model"], sort=False)[["L2_avg", "col_avg"]].median().reset_index()
+    base = tab[tab.model == "ego"].set_index(["eval_split", "metric"])
+    tab["L2 / ego"] = [r.L2_avg / base.loc[(r.eval_split, r.metric), "L2_avg"] for r in tab.itertuples()]
+    tab["col / ego"] = [r.col_avg / base.loc[(r.eval_split, r.metric), "col_avg"] for r in tab.itertuples()]
+    print(tab.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
