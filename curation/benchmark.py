@@ -5,7 +5,8 @@ planner on 100 % of the train split, the γ sweep of Table 4, per-condition/cate
 ``results.parquet`` has one row per (strategy, budget, seed, eval_split, evaluation, metric) with
 columns ``strategy, budget, seed, eval_split, evaluation, metric, value``; budget is a fraction of
 the train split, eval_split the held-out split evaluated (selection never reads it), evaluation the
-metric's kernel (``geometric`` or ``vad``, curation.metrics). Runs resume:
+planning metric's kernel (``geometric`` or ``vad``, curation.metrics) or ``perception`` (detection AP
+and motion minADE / minFDE / MR, curation.metrics_perception; the report's appendix). Runs resume:
 each loop checkpoints its rounds, rounds shared between strategies are trained once, and rows
 already in an earlier ``results.parquet`` are not recomputed.
 """
@@ -22,7 +23,7 @@ import numpy as np
 import pandas as pd
 
 from curation.errors import ActiveADError
-from curation.loop import LoopConfig, budgets, fit_seed, plans_only, run_loop
+from curation.loop import PERCEPTION_FILE, LoopConfig, budgets, fit_seed, plans_only, run_loop
 from curation.oracle import Oracle
 from curation.outputs import load_outputs, save_outputs
 from curation.pool import Pool
@@ -37,6 +38,10 @@ ABLATIONS = ("ed+de", "ed+de+sc", "ra+de+sc+au")
 COLUMNS = ["strategy", "budget", "seed", "eval_split", "evaluation", "metric", "value"]
 #: metric kernels of every row (curation.metrics.METRICS); the first is the headline
 EVALUATIONS = ("vad", "geometric")
+#: the evaluation of the detection and motion rows (curation.metrics_perception.perception_summary)
+PERCEPTION = "perception"
+#: the appendix table's columns: AP is the nuScenes centre-distance AP (mean of 0.5/1/2/4 m)
+APPENDIX = ("mAP", "AP_vehicle", "AP_pedestrian", "AP_cyclist", "mATE", "minADE", "minFDE", "MR")
 GAMMAS = (0.0, 0.5, 0.8, 1.0)
 METRICS = ("L2_1s", "L2_2s", "L2_3s", "L2_avg", "col_1s", "col_2s", "col_3s", "col_avg", "colrot_avg")
 
@@ -106,13 +111,20 @@ def parse_eval_splits(text: str, pool: Pool) -> tuple[str, ...]:
 
 def metric_rows(metrics: dict, strategy: str, budget: float, seed: int, eval_split: str = "val",
                 evaluation: str | None = None) -> list[dict]:
-    """Flatten an evaluate() dict into results rows (L2 in m, collision in %)."""
+    """Flatten an evaluate() dict into results rows (L2 in m, collision in %); with ``evaluation``
+    :data:`PERCEPTION`, a perception_metrics() dict into its appendix rows (perception_summary)."""
     rows = []
     kind = evaluation or metrics.get("metric", "geometric")
 
     def put(name, v):
         rows.append({"strategy": strategy, "budget": float(budget), "seed": int(seed), "eval_split": eval_split,
                      "evaluation": kind, "metric": name, "value": float("nan") if v is None else float(v)})
+
+    if kind == PERCEPTION:
+        from curation.metrics_perception import perception_summary
+        for name, v in perception_summary(metrics).items():
+            put(name, v)
+        return rows
 
     def block(m, suffix=""):
         for h in ("1s", "2s", "3s", "avg"):
@@ -309,13 +321,17 @@ class Benchmark:
         rows = []
         pdir = self._full_dir(seed)
         os.makedirs(pdir, exist_ok=True)
+        fitted.save(os.path.join(pdir, "planner.ckpt"))  # the appendix's metrics can be recomputed from it
         for name in self.preset.eval_splits:
             ev = self.pool.split(name)
-            plans = plans_only(fitted.predict(ev, ev.clip_ids))
+            o = fitted.predict(ev, ev.clip_ids)
+            labels = oracle.labels(ev.clip_ids)
+            plans = plans_only(o)
             save_outputs(os.path.join(pdir, f"plans_{name}.npz"), plans)
             for kind in EVALUATIONS:
-                m = evaluate(ev, plans, oracle.labels(ev.clip_ids), metric=kind)
+                m = evaluate(ev, plans, labels, metric=kind)
                 rows += metric_rows(m, "full", 1.0, seed, name, kind)
+            rows += metric_rows(_store_perception(pdir, name, o, labels), "full", 1.0, seed, name, PERCEPTION)
         return rows
 
     def _full_dir(self, seed: int) -> str:
@@ -351,32 +367,59 @@ class Benchmark:
         return out
 
     def fill_evaluations(self) -> int:
-        """Rows of every kernel in :data:`EVALUATIONS` that are missing, computed from the saved
-        plans (no training); returns the number of (run, split, kernel) cells added."""
+        """Rows of every kernel in :data:`EVALUATIONS` and of :data:`PERCEPTION` that are missing,
+        computed from what each round keeps (no training): the saved plans, and the round's
+        ``perception_<split>.json``, or where a round has none (rounds of older versions), its
+        eval split re-predicted from its ``planner.ckpt`` (the metrics are then stored beside it).
+        Returns the number of (run, split, evaluation) cells added."""
         from curation.metrics import evaluate
         r = self.rows
         have = set(zip(r.strategy, r.budget.astype(float).round(6), r.seed.astype(int), r.eval_split, r.evaluation,
                        strict=True))
         oracle = Oracle(self.pool, free_splits=self.preset.eval_splits)
-        added, rows, held = 0, [], {}
+        added, rows, held, perception = 0, [], {}, {}
         # split by split: the split's labels are read once, and VAD's agent rasters are kept between plans
-        for s, b, seed, split, path in sorted(self._plans(), key=lambda x: self.preset.eval_splits.index(x[3])):
+        cells = sorted(self._plans(), key=lambda x: self.preset.eval_splits.index(x[3]))
+        todo_p = [c for c in cells if (c[0], round(c[1], 6), c[2], c[3], PERCEPTION) not in have]
+        repredict = {(os.path.dirname(c[4]), c[3]) for c in todo_p if _needs_prediction(os.path.dirname(c[4]), c[3])}
+        for s, b, seed, split, path in cells:
             todo = [k for k in EVALUATIONS if (s, round(b, 6), seed, split, k) not in have]
-            if not todo or not os.path.exists(path):
+            cdir = os.path.dirname(path)
+            want_p = (s, round(b, 6), seed, split, PERCEPTION) not in have
+            if not (todo and os.path.exists(path)) and not (want_p and _has_perception(cdir, split)):
                 continue
             if split not in held:
                 ev = self.pool.split(split)
                 held.clear()
                 held[split] = (ev, oracle.labels(ev.clip_ids))
             ev, labels = held[split]
-            plans = load_outputs(path)
-            for kind in todo:
-                m = evaluate(ev, plans, labels, metric=kind)
-                rows += metric_rows(m, s, b, seed, split, kind)
+            if todo and os.path.exists(path):
+                plans = load_outputs(path)
+                for kind in todo:
+                    m = evaluate(ev, plans, labels, metric=kind)
+                    rows += metric_rows(m, s, b, seed, split, kind)
+                    added += 1
+            if want_p and _has_perception(cdir, split):
+                if (cdir, split) not in perception:
+                    if (cdir, split) in repredict:
+                        done_p = sum(k in repredict for k in perception) + 1
+                        self.log(f"[bench] perception: re-predicting {split} from {os.path.relpath(cdir, self.out)}"
+                                 f"/planner.ckpt ({done_p} of {len(repredict)})")
+                    perception[(cdir, split)] = self._perception(cdir, split, ev, labels)
+                rows += metric_rows(perception[(cdir, split)], s, b, seed, split, PERCEPTION)
                 added += 1
         if rows:
             self._add(rows)
         return added
+
+    def _perception(self, cdir: str, split: str, ev: Pool, labels) -> dict:
+        """The round's perception_metrics() on ``split``: stored, else re-predicted from its checkpoint."""
+        from curation.metrics_perception import read_perception
+        path = os.path.join(cdir, PERCEPTION_FILE.format(split=split))
+        if os.path.exists(path):
+            return read_perception(path)
+        fitted = self.make_planner().load(os.path.join(cdir, "planner.ckpt"))
+        return _store_perception(cdir, split, fitted.predict(ev, ev.clip_ids), labels)
 
     def _allocations(self, seed: int) -> None:
         """Table 4's allocation counts per γ (cheap: no training)."""
@@ -405,6 +448,27 @@ def _task_name(task) -> str:
     """'seed0/loop/random', 'seed0/full', 'seed0/gamma/0.8' (the keys of extra.json's task_s)."""
     seed, kind, arg = task
     return f"seed{seed}/{kind}" + ("" if arg is None else f"/{arg}")
+
+
+def _has_perception(cdir: str, split: str) -> bool:
+    """A round folder that keeps the perception metrics of ``split`` or the checkpoint to recompute them."""
+    return os.path.exists(os.path.join(cdir, PERCEPTION_FILE.format(split=split))) or \
+        os.path.exists(os.path.join(cdir, "planner.ckpt"))
+
+
+def _needs_prediction(cdir: str, split: str) -> bool:
+    """A round folder whose perception metrics of ``split`` must be re-predicted from its checkpoint."""
+    return not os.path.exists(os.path.join(cdir, PERCEPTION_FILE.format(split=split))) and \
+        os.path.exists(os.path.join(cdir, "planner.ckpt"))
+
+
+def _store_perception(cdir: str, split: str, outputs, labels) -> dict:
+    """perception_metrics() of ``outputs`` against ``labels``, written to the round's PERCEPTION_FILE."""
+    from curation.io import atomic_write_json, json_safe
+    from curation.metrics_perception import perception_metrics
+    res = json_safe(perception_metrics(outputs, labels))
+    atomic_write_json(os.path.join(cdir, PERCEPTION_FILE.format(split=split)), res)
+    return res
 
 
 _WORKER: Benchmark | None = None
@@ -581,14 +645,41 @@ def check_complete(results: pd.DataFrame, preset: Preset) -> list[str]:
 
 
 def result_groups(results: pd.DataFrame, eval_splits):
-    """(eval_split, evaluation, rows) for each split in ``eval_splits`` order and each metric kernel
-    present ('vad' before 'geometric')."""
+    """(eval_split, evaluation, rows) for each split in ``eval_splits`` order and each planning metric
+    kernel present ('vad' before 'geometric'; the perception rows are the appendix's)."""
     out = []
     for split in eval_splits:
-        sub = results[results.eval_split == split]
+        sub = results[(results.eval_split == split) & (results.evaluation != PERCEPTION)]
         for kind in sorted(set(sub.evaluation), key=lambda k: (k != "vad", k)):
             out.append((split, kind, sub[sub.evaluation == kind]))
     return out
+
+
+def appendix(results: pd.DataFrame, preset: Preset) -> dict[str, str]:
+    """The paper's appendix table per eval split: detection and motion metrics (:data:`APPENDIX`)
+    per strategy × budget, mean ± std over seeds, and the 100 % planner; keyed by title."""
+    out = {}
+    p = results[results.evaluation == PERCEPTION]
+    order = [s for s in dict.fromkeys(TABLE2 + ABLATIONS + PLUS_ABLATIONS + tuple(preset.strategies))
+             if s in set(p.strategy)]
+    for split in preset.eval_splits:
+        sub = p[p.eval_split == split]
+        if sub.empty:
+            continue
+        t = _table(sub, order, list(APPENDIX), preset.budgets)
+        if "full" in set(sub.strategy):
+            t += "\n" + _table(sub, ["full"], list(APPENDIX), [1.0]).split("\n", 2)[-1]
+        out[f"Appendix: perception and prediction per strategy × budget [{split}]"] = t
+    return out
+
+
+APPENDIX_NOTE = (
+    "Detection: nuScenes AP matched by centre distance (the mean of 0.5, 1, 2 and 4 m) per class, mAP "
+    "their mean, mATE the translation error (m) at 2 m; NDS needs the size, orientation, velocity and "
+    "attribute errors, which the planner's outputs do not carry. Motion: minADE and minFDE (m) over the "
+    "K modes and the miss rate MR (minFDE > 2 m) of the agents detected within 2 m. Mean ± std over "
+    "seeds; `—` where a metric has no value (a class without labels). A 100 % run that kept neither "
+    "these metrics nor its checkpoint (benchmarks of earlier versions) has no row here.")
 
 
 def write_report(out_dir: str, results: pd.DataFrame, extra: dict, preset: Preset, header: str,
@@ -602,6 +693,11 @@ def write_report(out_dir: str, results: pd.DataFrame, extra: dict, preset: Prese
     if len(rank):
         parts.append("## Choosing on val: mean ratio to random of L2_avg and col_avg at 20 % and 30 % "
                      f"(`{EVALUATIONS[0]}` metric; lower is better)\n\n" + _markdown(rank) + "\n")
+    app = appendix(results, preset)
+    if app:
+        parts.append(f"# Appendix: perception and prediction (`{PERCEPTION}`)\n\n{APPENDIX_NOTE}\n")
+        for name, t in app.items():
+            parts.append(f"## {name}\n\n{t}\n")
     for c in charts:
         parts.append(f"![{os.path.basename(c)}]({os.path.basename(c)})\n")
     path = os.path.join(out_dir, "REPORT.md")

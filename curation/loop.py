@@ -29,7 +29,7 @@ import pandas as pd
 import curation
 from curation import strategies
 from curation.errors import ActiveADError, SelectionError
-from curation.io import atomic_dir, atomic_write_json
+from curation.io import atomic_dir, atomic_write_json, json_safe
 from curation.oracle import Oracle
 from curation.outputs import PlannerOutputs, load_outputs, save_outputs
 from curation.pool import Pool
@@ -37,6 +37,8 @@ from curation.pool.rules import DEFAULT_TAU_C
 from curation.runlock import run_folder_lock
 
 STATE_SCHEMA = "activead.loop/v1"
+#: a round cache's detection / motion metrics of an eval split (curation.metrics_perception.perception_metrics)
+PERCEPTION_FILE = "perception_{split}.json"
 
 
 #: the strategy registry (curation.strategies): the loop runs any strategy declared there
@@ -296,7 +298,8 @@ class ActiveLearningLoop:
         """Fit on ``labeled``, evaluate on every eval split, predict on the unlabeled train clips.
         Returns (fitted, {split: metrics}, outputs or None). Shared between strategies through the
         cache when the labeled set and fit seed match; the cache also keeps each split's plans
-        (``plans_<split>.npz``, outputs without agents) so that metrics can be recomputed later."""
+        (``plans_<split>.npz``, outputs without agents) so that metrics can be recomputed later, and
+        their detection / motion metrics (:data:`PERCEPTION_FILE`)."""
         from curation.metrics import evaluate
         cdir = os.path.join(self.cache_dir, self.cache_key(k, labeled)) if self.cache_dir else None
         # coreset measures distances to the labeled clips too, so it needs outputs on every train clip
@@ -318,11 +321,15 @@ class ActiveLearningLoop:
                     save_outputs(opath, out)
             return fitted, evals, out
         fitted = self.planner.fit(self.train, labeled, self.oracle, seed=fit_seed(self.config.seed, k))
-        evals, plans = {}, {}
+        evals, plans, perception = {}, {}, {}
         for name, split in self.evals.items():
             o = self._predict(fitted, split, split.clip_ids)
-            evals[name] = evaluate(split, o, self.oracle.labels(split.clip_ids))
+            labels = self.oracle.labels(split.clip_ids)
+            evals[name] = evaluate(split, o, labels)
             plans[name] = plans_only(o)
+            if cdir:  # the plans drop the agents: their detection and motion metrics are kept instead
+                from curation.metrics_perception import perception_metrics
+                perception[name] = perception_metrics(o, labels)
         out = self._predict(fitted, self.train, targets) if need_outputs else None
         if cdir:
             tmp = f"{cdir}.tmp-{os.getpid()}"
@@ -332,6 +339,7 @@ class ActiveLearningLoop:
                 save_outputs(os.path.join(tmp, out_name), out)
             for name, p in plans.items():
                 save_outputs(os.path.join(tmp, f"plans_{name}.npz"), p)
+                atomic_write_json(os.path.join(tmp, PERCEPTION_FILE.format(split=name)), json_safe(perception[name]))
             stored = evals[self.config.eval_split] if not self.config.extra_eval_splits else {"by_split": evals}
             atomic_write_json(os.path.join(tmp, "metrics.json"), stored, indent=1)
             if os.path.exists(cdir):

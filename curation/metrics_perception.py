@@ -322,3 +322,56 @@ def format_perception(res: dict) -> str:
         m = mo[name]
         lines.append(f"  {name:<46}" + f(m["minADE"]) + f(m["minFDE"]) + f(m["MR"]) + f"{m['agents']:>8}")
     return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- the benchmark's scalars
+def perception_summary(res: dict, where: str = "perception metrics") -> dict[str, float]:
+    """The scalars of a :func:`perception_metrics` dict that the benchmark keeps (its appendix table),
+    metric name -> value, metrics without a value (a class without labels) left out:
+
+    ``mAP``; ``AP_<class>`` (mean over the distance thresholds); ``AP@<d>m`` (mean over the classes
+    with labels); ``mATE`` (m) and the other mean TP errors present; ``minADE``, ``minFDE`` (m) and
+    ``MR`` (fraction) over every matched agent, and ``minADE@<class>`` etc.; ``agents`` (matched,
+    with a future) and ``frames``. A missing or non-numeric field raises ActiveADError naming
+    ``where`` and the field (the dict may come from a file)."""
+    def get(*keys, optional=False):
+        v = res
+        for i, k in enumerate(keys):
+            if not isinstance(v, dict) or k not in v:
+                if optional:
+                    return None
+                raise ActiveADError(f"{where}: field '{'.'.join(keys[:i + 1])}' is missing")
+            v = v[k]
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):
+            raise ActiveADError(f"{where}: field '{'.'.join(keys)}' is {v!r}, not a number or null")
+        return v
+
+    out = {"mAP": get("detection", "mAP")}
+    ths = [str(float(t)) for t in DIST_THRESHOLDS]
+    for name in AGENT_CLASSES:
+        out[f"AP_{name}"] = get("detection", "AP", name, "mean")
+    for t in ths:
+        vals = [get("detection", "AP", name, t) for name in AGENT_CLASSES]
+        vals = [v for v in vals if v is not None]
+        out[f"AP@{float(t):g}m"] = float(np.mean(vals)) if vals else None
+    for k in TP_FIELDS:
+        out[f"m{k}"] = get("detection", f"m{k}", optional=k != "ATE")
+    for group in ("all", *AGENT_CLASSES):
+        suffix = "" if group == "all" else f"@{group}"
+        for k in ("minADE", "minFDE", "MR"):
+            out[f"{k}{suffix}"] = get("motion", group, k)
+    out["agents"] = get("motion", "all", "agents")
+    out["frames"] = get("frames")
+    return {k: float(v) for k, v in out.items() if v is not None and np.isfinite(v)}
+
+
+def read_perception(path: str) -> dict:
+    """A stored :func:`perception_metrics` dict (``perception_<split>.json`` of a round), checked:
+    standard JSON, every field :func:`perception_summary` reads present and numeric; else
+    ActiveADError naming the file and the field."""
+    from curation.pool.jsontable import load_json
+    res = load_json(path, "perception metrics file")
+    if not isinstance(res, dict):
+        raise ActiveADError(f"{path}: expected a JSON object, got {type(res).__name__}")
+    perception_summary(res, where=path)
+    return res

@@ -67,8 +67,9 @@ def test_bench_quick_tables_are_complete_and_finite(root, tmp_path):
     quick = PRESETS["quick"].strategies
     assert set(quick) | {"full", "ed-gamma0", "ed-gamma0.5", "ed-gamma0.8", "ed-gamma1"} <= set(df.strategy)
     # the fixture pool has no test split: evaluated on val, every row for both metric kernels
-    assert set(df.eval_split) == {"val"} and set(df.evaluation) == {"vad", "geometric"}
-    assert df.groupby("evaluation").size().nunique() == 1
+    # (and the appendix's detection / motion rows, curation.benchmark.PERCEPTION)
+    assert set(df.eval_split) == {"val"} and set(df.evaluation) == {"vad", "geometric", "perception"}
+    assert df[df.evaluation != "perception"].groupby("evaluation").size().nunique() == 1
     main = df[df.metric.isin(["L2_1s", "L2_2s", "L2_3s", "L2_avg", "col_1s", "col_2s", "col_3s", "col_avg"])]
     assert main.value.map(math.isfinite).all()
     for s in quick:
