@@ -16,7 +16,12 @@ evaluates each on val and test with VAD's metric and the geometric one:
 
 Each agent is encoded by a shared MLP with the ego state, max-pooled over agents (DeepSets), and
 concatenated with the ego state; the head predicts residuals (3 commands × 6 × 2 m) on constant
-velocity, with L1 on the recorded command's plan as every built-in planner does. The gap between
+velocity, with L1 on the recorded command's plan as every built-in planner does. With ``--detections CKPT`` (a lidar-bev checkpoint), three more
+rows read the same features from that planner's own detections instead (score >= 0.3; centre,
+class, and from its most likely motion mode the velocity and the future; no size or yaw, which the
+outputs do not carry): ``det-boxes``, ``det-boxes+velocity``, ``det-boxes+futures``. They tell
+whether a plan head on detections would close the gap, or whether detection and prediction are
+what is missing. The gap between
 ``ego`` and ``gt-boxes+futures`` bounds what any perception labels can change in this planner
 family's plans on this pool, whatever clips are labeled. Writes
 ``{"rows": [{"model", "seed", "eval_split", "metric", "L2_1s", .., "L2_avg", "col_1s", .., "col_avg",
@@ -36,6 +41,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 MODELS = ("ego", "gt-boxes", "gt-boxes+velocity", "gt-boxes+futures")
+DET_MODELS = ("det-boxes", "det-boxes+velocity", "det-boxes+futures")   # with --detections CKPT
 AGENT_DIM = 2 + 2 + 2 + 3 + 2 + 12 + 6  # xy, log size, sin/cos yaw, class, velocity, future (6 × 2), its mask
 VELOCITY = slice(9, 11)                  # the columns ``gt-boxes`` does not see
 FUTURE = slice(11, AGENT_DIM)            # the columns only ``gt-boxes+futures`` sees
@@ -60,14 +66,44 @@ def agent_features(labels, lrows: np.ndarray, n: int) -> tuple[np.ndarray, np.nd
     return A, M
 
 
-def split_data(pool, oracle, split: str, n_agents: int) -> dict:
+def detection_features(outputs, n: int, score_min: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
+    """A planner's detections (PlannerOutputs, frames in the pool's order) -> the layout of
+    :func:`agent_features`: centre, class, and velocity / future from the most likely mode."""
+    F = outputs.n_frames
+    A = np.zeros((F, n, AGENT_DIM), np.float32)
+    M = np.zeros((F, n), bool)
+    off = outputs.agent_offsets
+    for i in range(F):
+        s, e = off[i], off[i + 1]
+        idx = s + np.flatnonzero(outputs.agent_score[s:e] >= score_min)
+        xy = outputs.agent_xy[idx]
+        a = idx[np.argsort(np.hypot(xy[:, 0], xy[:, 1]), kind="stable")[:n]]
+        k = len(a)
+        best = outputs.agent_mode_prob[a].argmax(-1)
+        fut = outputs.agent_traj[a, best] - outputs.agent_xy[a][:, None]              # (k, 6, 2)
+        A[i, :k, 0:2] = outputs.agent_xy[a] / 30.0
+        A[i, :k, 5] = 1.0                                                             # cos(yaw = 0)
+        A[i, :k, 6:9] = np.eye(3)[outputs.agent_class[a].astype(int)]
+        A[i, :k, VELOCITY] = fut[:, 0] / 0.5 / 10.0
+        A[i, :k, 11:23] = fut.reshape(k, 12) / 10.0
+        A[i, :k, 23:] = 1.0
+        M[i, :k] = True
+    return A, M
+
+
+def split_data(pool, oracle, split: str, n_agents: int, detector=None) -> dict:
     from model.common import ego_state
     ids = list(pool.split(split).clip_ids)
     rows = pool.frame_rows(ids)
     labels = oracle.reveal(ids)
     lrows = labels.rows_for_tokens(pool.frames["sample_token"].to_numpy(dtype=str)[rows])
     A, M = agent_features(labels, lrows, n_agents)
-    return {"rows": rows, "labels": labels, "ego": ego_state(pool, rows), "A": A, "M": M}
+    d = {"rows": rows, "labels": labels, "ego": ego_state(pool, rows), "A": A, "M": M}
+    if detector is not None:
+        sp = pool.split(split)
+        out = detector.predict(sp, sp.clip_ids, progress=True)
+        d["dA"], d["dM"] = detection_features(out, n_agents)
+    return d
 
 
 def make_net(model: str):
@@ -80,7 +116,8 @@ def make_net(model: str):
         def __init__(self):
             super().__init__()
             self.agents = model != "ego"
-            self.hide = {"gt-boxes": VELOCITY.start, "gt-boxes+velocity": FUTURE.start}.get(model, AGENT_DIM)
+            kind = model.split("-", 1)[1] if model != "ego" else model
+            self.hide = {"boxes": VELOCITY.start, "boxes+velocity": FUTURE.start}.get(kind, AGENT_DIM)
             self.enc = nn.Sequential(nn.Linear(AGENT_DIM + 6, 64), nn.ReLU(), nn.Linear(64, 64))
             self.head = nn.Sequential(nn.Linear(6 + (64 if self.agents else 0), 128), nn.ReLU(),
                                       nn.Linear(128, 128), nn.ReLU(), nn.Linear(128, 36))
@@ -107,7 +144,8 @@ def train(pool, data: dict, model: str, seed: int, steps: int, batch: int = 256,
     seed_everything(seed)
     rows = data["rows"]
     T = torch.from_numpy
-    ego, A, M = T(data["ego"]), T(data["A"]), T(data["M"])
+    det = model.startswith("det-")
+    ego, A, M = T(data["ego"]), T(data["dA" if det else "A"]), T(data["dM" if det else "M"])
     y = T(pool.ego_fut[rows].astype(np.float32))
     m = T(pool.ego_fut_mask[rows].astype(np.float32))
     cmd = T(pool.command_index[rows].astype(np.int64))
@@ -134,6 +172,7 @@ def main(argv=None) -> int:
     ap.add_argument("--agents", type=int, default=16)
     ap.add_argument("--eval-splits", default="val,test")
     ap.add_argument("--models", default=",".join(MODELS))
+    ap.add_argument("--detections", help="a lidar-bev checkpoint: add the det-* rows from its detections")
     args = ap.parse_args(argv)
     import torch
 
@@ -144,13 +183,20 @@ def main(argv=None) -> int:
     from model.common import outputs_for_rows, set_threads
     set_threads()
     models = [m for m in args.models.split(",") if m]
-    bad = [m for m in models if m not in MODELS]
+    bad = [m for m in models if m not in MODELS + DET_MODELS]
     if bad:
-        raise SystemExit(f"--models: unknown model '{bad[0]}' (choose from {', '.join(MODELS)})")
+        raise SystemExit(f"--models: unknown model '{bad[0]}' (choose from {', '.join(MODELS + DET_MODELS)})")
+    detector = None
+    if args.detections:
+        from curation.planner import get_planner
+        detector = get_planner("lidar-bev").load(args.detections)
+        models += [m for m in DET_MODELS if m not in models]
+    elif any(m in DET_MODELS for m in models):
+        raise SystemExit("--models: the det-* rows need --detections CKPT")
     pool = open_pool()
     oracle = Oracle(pool)
-    train_data = split_data(pool, oracle, "train", args.agents)
-    evals = {s: split_data(pool, oracle, s, args.agents) for s in args.eval_splits.split(",") if s}
+    train_data = split_data(pool, oracle, "train", args.agents, detector)
+    evals = {s: split_data(pool, oracle, s, args.agents, detector) for s in args.eval_splits.split(",") if s}
     rows = []
     for seed in [int(s) for s in args.seeds.split(",")]:
         for model in models:
@@ -158,8 +204,9 @@ def main(argv=None) -> int:
             net = train(pool, train_data, model, seed, args.steps)
             train_s = time.perf_counter() - t0
             for split, d in evals.items():
+                keys = ("ego", "dA", "dM") if model.startswith("det-") else ("ego", "A", "M")
                 with torch.no_grad():
-                    plan = net(*(torch.from_numpy(d[k]) for k in ("ego", "A", "M"))).numpy().astype(np.float64)
+                    plan = net(*(torch.from_numpy(d[k]) for k in keys)).numpy().astype(np.float64)
                 out = outputs_for_rows(pool, d["rows"], plan)
                 for metric in ("vad", "geometric"):
                     r = evaluate(pool, out, d["labels"], metric=metric)
