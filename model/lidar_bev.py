@@ -375,3 +375,22 @@ class LidarBEVPlanner:
         net = self.make_net(cfg)
         load_weights(path, net, state)
         return self.fitted_cls(cfg, net.to(memory_format=torch.channels_last), history)
+
+
+@dataclass
+class LidarBEVFreeConfig(LidarBEVConfig):
+    plan_unlabeled: bool = True    # the plan loss on every clip of the labeled clips' split
+
+
+class FittedLidarBEVFree(FittedLidarBEV):
+    name = "lidar-bev-free"
+
+
+class LidarBEVFreePlanner(LidarBEVPlanner):
+    """lidar-bev with ``plan_unlabeled`` on (DESIGN.md §5): the boxes and agent futures of the
+    labeled clips, the recorded trajectories of every clip of their split. Registered as
+    ``lidar-bev-free`` so that ``loop``, ``curate`` and ``bench`` can name it."""
+
+    name = "lidar-bev-free"
+    config_cls = LidarBEVFreeConfig
+    fitted_cls = FittedLidarBEVFree

@@ -13,9 +13,10 @@ from tests.builder import clip_of as _clip
 
 
 def test_registry_names():
-    for name in ("lidar-bev", "agent-bev", "constant-velocity", "ego-mlp"):
+    for name in ("lidar-bev", "lidar-bev-free", "agent-bev", "constant-velocity", "ego-mlp"):
         p = get_planner(name)
         assert isinstance(p, Planner) and p.name == name
+    assert get_planner("lidar-bev-free").config.plan_unlabeled and not get_planner("lidar-bev").config.plan_unlabeled
 
 
 def test_lidar_bev_contract_seed_and_checkpoint(pool, tmp_path):
