@@ -299,3 +299,31 @@ def test_bad_budgets_and_cost_files_are_one_line_errors(pool, outputs, tmp_path,
         lines = err.strip().splitlines()
         assert len(lines) == 1 and msg in lines[0] and "Traceback" not in err, err
     assert not (tmp_path / "m.json").exists()  # nothing written on a refused budget
+
+
+# ----------------------------------------------------------------- loop config and the benchmark's table
+def test_loop_config_in_clips_keeps_its_identity_and_checks_cost_fields():
+    from curation.loop import LoopConfig
+
+    d = LoopConfig("random").to_dict()
+    assert not {"budget_unit", "cost_csv", "cost_constant", "box_score", "cost_fill"} & set(d)
+    assert LoopConfig("random", budget_unit="boxes").to_dict()["budget_unit"] == "boxes"
+    with pytest.raises(CostError, match="--budget-unit cost needs exactly one"):
+        LoopConfig("random", budget_unit="cost")
+    with pytest.raises(CostError, match="--cost-fill must be one of"):
+        LoopConfig("random", budget_unit="frames", cost_fill="knapsack")
+
+
+def test_benchmark_table_of_l2_against_realised_boxes():
+    from curation.benchmark import realised_points, realised_table
+
+    realised = {"random/seed0": {"0.1": {"clips": 10, "frames": 400, "boxes": 1000},
+                                 "0.2": {"clips": 20, "frames": 800, "boxes": 3000}},
+                "random/seed1": {"0.1": {"clips": 10, "frames": 400, "boxes": 2000},
+                                 "0.2": {"clips": 20, "frames": 800, "boxes": 5000}}}
+    rows = pd.DataFrame([{"strategy": "random", "budget": b, "seed": s, "metric": "L2_avg", "value": v}
+                         for b, s, v in ((0.1, 0, 1.0), (0.1, 1, 1.2), (0.2, 0, 0.8), (0.2, 1, 0.8))])
+    p = realised_points(rows, realised)
+    assert p["boxes"].tolist() == [1500, 4000] and p["L2_avg"].tolist() == pytest.approx([1.1, 0.8])
+    t = realised_table(rows, realised)
+    assert "| random | 20% | 20 | 4000 | 0.800 | -0.1200 |" in t  # (0.8 − 1.1) / 2.5 k boxes
