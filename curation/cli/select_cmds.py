@@ -81,8 +81,10 @@ def _labeled(pool, labeled: str | None, force: bool) -> tuple[list[str], int]:
 
 def _print_selection(pool, sel, m, labeled, out, as_json):
     if as_json:
-        typer.echo(dumps({"manifest": out, "strategy": m.strategy, "round": m.round, "budget": m.budget,
-                               "selected": m.selected}))
+        rec = {"manifest": out, "strategy": m.strategy, "round": m.round, "budget": m.budget, "selected": m.selected}
+        if m.cost is not None:  # a budget in frames, boxes or cost
+            rec["cost"] = m.cost
+        typer.echo(dumps(rec))
         return
     typer.echo(f"{m.strategy}: selected {len(m.selected)} of {len(pool) - len(labeled)} unlabeled clips "
                f"(round {m.round}) -> {out}")
