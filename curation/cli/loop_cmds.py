@@ -227,6 +227,11 @@ def bench(out: Annotated[str, typer.Option("--out", help="Benchmark folder (resu
             sub = primary[primary.strategy.isin(B.TABLE2 + ("full",)) & (primary.metric == m)]
             save_png(metric_budget_chart(sub, m), path)
             charts.append(path)
+        if b.extra.get("realised"):  # L2 against the realised boxes labeled (docs/DESIGN.md §11)
+            from curation.viz.charts import metric_boxes_chart
+            path = os.path.join(b.out, "L2_avg_vs_boxes.png")
+            save_png(metric_boxes_chart(B.realised_points(primary, b.extra["realised"]), "L2_avg"), path)
+            charts.append(path)
     except ImportError:
         pass
     header = (f"preset `{preset}`, planner `{pr.planner}` {pr.planner_params}, device {device}, seeds {list(pr.seeds)}, "

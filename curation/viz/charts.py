@@ -296,6 +296,23 @@ def metric_budget_chart(results: pd.DataFrame, metric: str, reference: str = FUL
 
 
 # ------------------------------------------------------------------ export
+def metric_boxes_chart(points: pd.DataFrame, metric: str = "L2_avg") -> alt.Chart:
+    """Mean ``metric`` vs the realised boxes labeled (the Oracle's count), one line per strategy, a
+    point per budget. points: curation.benchmark.realised_points (strategy, budget, clips, boxes,
+    ``metric``)."""
+    _need(points, ("strategy", "budget", "boxes", metric), "points")
+    t = points[np.isfinite(points[metric].astype(float))]
+    if t.empty:
+        raise ChartError(f"points: no finite '{metric}' to draw against realised boxes")
+    tips = ["strategy", alt.Tooltip("budget:Q", format=".0%"), alt.Tooltip("clips:Q", format=".0f"),
+            alt.Tooltip("boxes:Q", format=",.0f"), alt.Tooltip(f"{metric}:Q", format=".4f")]
+    return alt.Chart(t).mark_line(point=True).encode(
+        x=alt.X("boxes:Q", title="realised boxes labeled (mean over seeds)"),
+        y=alt.Y(f"{metric}:Q", title=metric, scale=alt.Scale(zero=False)),
+        color=alt.Color("strategy:N", title="strategy"), order="boxes:Q", tooltip=tips,
+    ).properties(width=380, height=240, title=f"{metric} vs realised boxes labeled")
+
+
 def to_png(chart: alt.TopLevelMixin, scale: float = 1.0) -> bytes:
     """PNG bytes of a chart, rendered offline by vl-convert."""
     import vl_convert as vlc

@@ -327,3 +327,16 @@ def test_benchmark_table_of_l2_against_realised_boxes():
     assert p["boxes"].tolist() == [1500, 4000] and p["L2_avg"].tolist() == pytest.approx([1.1, 0.8])
     t = realised_table(rows, realised)
     assert "| random | 20% | 20 | 4000 | 0.800 | -0.1200 |" in t  # (0.8 − 1.1) / 2.5 k boxes
+
+
+def test_metric_boxes_chart_draws_a_line_per_strategy(tmp_path):
+    from curation.viz.charts import ChartError, metric_boxes_chart, save_png
+
+    pts = pd.DataFrame({"strategy": ["random", "random", "activead"], "budget": [0.1, 0.2, 0.1],
+                        "clips": [10, 20, 10], "boxes": [1500.0, 4000.0, 1200.0], "L2_avg": [1.1, 0.8, 1.0]})
+    spec = metric_boxes_chart(pts).to_dict()
+    assert spec["encoding"]["x"]["field"] == "boxes" and spec["encoding"]["color"]["field"] == "strategy"
+    assert len(spec["datasets"][next(iter(spec["datasets"]))]) == 3
+    assert save_png(metric_boxes_chart(pts), str(tmp_path / "c.png"))
+    with pytest.raises(ChartError, match="no finite 'L2_avg'"):
+        metric_boxes_chart(pts.assign(L2_avg=np.nan))
