@@ -1,0 +1,46 @@
+"""bench/headroom.py's feature kernels: the nearest agents first, the columns each row may see."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from curation.oracle import Oracle
+
+_spec = importlib.util.spec_from_file_location("headroom", Path(__file__).parents[2] / "bench" / "headroom.py")
+H = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(H)
+
+
+def test_agent_features_nearest_first_with_velocity(pool):
+    ids = list(pool.clip_ids)
+    labels = Oracle(pool).reveal(ids)
+    lrows = np.arange(len(labels.sample_token))
+    A, M = H.agent_features(labels, lrows, 3)
+    assert A.shape == (len(lrows), 3, H.AGENT_DIM) and M.shape == (len(lrows), 3)
+    counts = np.diff(labels.offsets)
+    np.testing.assert_array_equal(M.sum(1), np.minimum(counts, 3))
+    f = int(np.flatnonzero(counts >= 2)[0])
+    d = np.hypot(A[f, M[f], 0], A[f, M[f], 1])
+    assert (np.diff(d) >= 0).all()                                  # nearest first
+    s = labels.offsets[f]
+    a = s + np.argsort(np.hypot(*labels.xy[s:labels.offsets[f + 1]].T), kind="stable")[0]
+    if labels.fut_mask[a, 0]:
+        np.testing.assert_allclose(A[f, 0, H.VELOCITY] * 10 * 0.5, labels.fut[a, 0] - labels.xy[a], atol=1e-5)
+    assert not A[~M].any()                                          # padding is zero
+
+
+def test_each_row_sees_only_its_columns():
+    torch.manual_seed(0)
+    ego, A, M = torch.randn(4, 6), torch.randn(4, 5, H.AGENT_DIM), torch.ones(4, 5, dtype=torch.bool)
+    for model, seen in (("gt-boxes", H.VELOCITY.start), ("gt-boxes+velocity", H.FUTURE.start),
+                        ("det-boxes", H.VELOCITY.start), ("gt-boxes+futures", H.AGENT_DIM)):
+        net = H.make_net(model)
+        hidden, visible = A.clone(), A.clone()
+        hidden[..., seen:] += 1.0                                   # what the row must not see
+        visible[..., seen - 1] += 1.0                               # the last column it sees
+        assert torch.allclose(net(ego, A, M), net(ego, hidden, M)), model
+        assert not torch.allclose(net(ego, A, M), net(ego, visible, M)), model
+    net = H.make_net("ego")
+    assert torch.allclose(net(ego, A, M), net(ego, A + 1, M))       # the ego row reads no agent
