@@ -148,7 +148,8 @@ def _(chosen, get_review, pool):
     mo.vstack([mo.md(f"## Decide clip `{chosen}` ({pool.clips.loc[chosen, 'scene_name']}): {state}"), note_box,
                mo.hstack([approve_btn, reject_btn, defer_btn, more_btn], justify="start"),
                mo.md("Shortcuts: Ctrl-Alt-A approve, Ctrl-Alt-R reject, Ctrl-Alt-D defer (outside the note box). "
-                     "Pick another clip in the table above; without a pick, the best-ranked undecided clip.")])
+                     "Pick another clip in the table above; without a pick, the review queue's first undecided clip, "
+                     "else the best-ranked undecided one.")])
     return approve_btn, defer_btn, more_btn, note_box, reject_btn
 
 
@@ -167,7 +168,9 @@ def _(args, chosen, labeled, more_btn, outputs, pool, scores):
                                  exclude=labeled).join(scores[["DE", "SC", "AU", "score", "rank"]]
                                                        .rename(columns={"rank": "score_rank"}))
         except ActiveADError as e:
-            similar_view = mo.md(f"**more like this:** {e}")
+            import html
+
+            similar_view = mo.Html(f"<p><b>more like this:</b> {html.escape(str(e))}</p>")  # text, not markdown
         else:
             shown_near = near.reset_index()[["rank", "clip_id", "similarity", "scene_name", "subset", "category",
                                              "avg_speed", "DE", "SC", "AU", "score", "score_rank"]]
