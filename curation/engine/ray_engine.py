@@ -42,6 +42,7 @@ FRAME_COLUMNS = ["sample_token", "clip_id", "frame_idx", "DE", "SC", "AU"]
 DEFAULT_CONNECT_TIMEOUT_S = 10.0
 DEFAULT_JOIN_TIMEOUT_S = 15.0
 DEFAULT_RAY_PORT = 6379
+LOCAL_START_ATTEMPTS = 2
 
 
 # --------------------------------------------------------------------------- worker side
@@ -176,7 +177,8 @@ def connect(ray, address: str | None, num_cpus: int | None = None, verbose: bool
             connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S,
             join_timeout_s: float = DEFAULT_JOIN_TIMEOUT_S) -> bool:
     """Join the Ray cluster at ``address`` (an EngineError naming it when unreachable), else start a
-    local instance with ``num_cpus`` CPUs (default: this machine's), no dashboard. Returns True when
+    local instance with ``num_cpus`` CPUs (default: this machine's), no dashboard, its workers at
+    this process's niceness (a one-line EngineError if it does not start twice). Returns True when
     this call started or joined Ray (the caller then calls ``ray.shutdown()``), False when this
     process was already connected."""
     if address:
@@ -186,8 +188,19 @@ def connect(ray, address: str | None, num_cpus: int | None = None, verbose: bool
     kw = dict(logging_level=logging.INFO if verbose else logging.WARNING, log_to_driver=verbose)
     if address:
         _join(ray, address, join_timeout_s, kw)
-    else:
-        ray.init(num_cpus=int(num_cpus or os.cpu_count() or 1), include_dashboard=False, **kw)
+        return True
+    for attempt in range(LOCAL_START_ATTEMPTS):  # Ray gives its raylet 30 s, which a loaded machine can miss
+        try:  # workers at this process's priority (Ray's default adds 15, which starves them on a shared machine)
+            ray.init(num_cpus=int(num_cpus or os.cpu_count() or 1), include_dashboard=False,
+                     _system_config={"worker_niceness": 0}, **kw)
+            return True
+        except Exception as e:  # noqa: BLE001 - e.g. "The current node timed out during startup"
+            if ray.is_initialized():
+                ray.shutdown()
+            if attempt + 1 == LOCAL_START_ATTEMPTS:
+                raise EngineError(f"could not start a local Ray instance ({type(e).__name__}: "
+                                  f"{str(e).strip().splitlines()[0] if str(e).strip() else ''}); run again, or "
+                                  f"start one with `ray start --head` and pass --ray-address") from None
     return True
 
 
