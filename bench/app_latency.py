@@ -102,6 +102,7 @@ def main() -> None:
 
     from playwright.sync_api import sync_playwright
 
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))  # `timeout`: stop the app too
     load_start = os.getloadavg()[0]
     t0 = time.perf_counter()
     proc, url = start_app(extra)
