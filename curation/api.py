@@ -169,16 +169,17 @@ def select_and_write(pool: Pool, strategy: str, out: str, n: int | None = None, 
 
 
 # ---------------------------------------------------------------------------- fit, predict, score
-def fit_planner(pool: Pool, planner: str | object, labeled_ids, seed: int = 0, oracle=None, **planner_kw):
+def fit_planner(pool: Pool, planner: str | object, labeled_ids, seed: int = 0, oracle=None,
+                progress: bool = False, **planner_kw):
     """Reveal ``labeled_ids`` through the Oracle and train ``planner`` (a registered name or a Planner)
-    from scratch on them; returns the FittedPlanner."""
+    from scratch on them; returns the FittedPlanner. ``progress``: the planner's bars on stderr."""
     from curation.oracle import Oracle
-    from curation.planner import get_planner
+    from curation.planner import get_planner, progress_kw
 
     p = get_planner(planner, **planner_kw) if isinstance(planner, str) else planner
     oracle = oracle if oracle is not None else Oracle(pool)
     oracle.reveal(list(labeled_ids))
-    return p.fit(pool, list(labeled_ids), oracle, seed)
+    return p.fit(pool, list(labeled_ids), oracle, seed, **progress_kw(p.fit, progress))
 
 
 def score_round(pool: Pool, outputs, labeled=(), alpha: float = 1.0, beta: float = 1.0, eps_a: float | None = None,
@@ -223,13 +224,14 @@ def first_round(pool: Pool, cache_dir: str, fraction: float = 0.1, gamma: float 
     if progress:
         _say(f"first round: Ego-Diversity picked {len(sel.ids)} of {len(train)} train clips; "
              f"training planner '{planner}' from scratch ...")
-    fitted = fit_planner(pool, planner, sel.ids, seed)
+    fitted = fit_planner(pool, planner, sel.ids, seed, progress=progress)
     if hasattr(fitted, "save"):
         fitted.save(os.path.join(d, "model.ckpt"))
     picked = set(sel.ids)
     unlabeled = [c for c in train.clip_ids if c not in picked]
     if progress:
         _say(f"first round: predicting {len(unlabeled)} unlabeled clips ...")
-    save_outputs(out_path, fitted.predict(train, unlabeled))
+    from curation.planner import progress_kw
+    save_outputs(out_path, fitted.predict(train, unlabeled, **progress_kw(fitted.predict, progress)))
     write_selection(manifest_path, train, sel, [], 0, step="init")
     return manifest_path, out_path

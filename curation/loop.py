@@ -32,6 +32,7 @@ from curation.errors import ActiveADError, SelectionError
 from curation.io import atomic_dir, atomic_write_json, json_safe
 from curation.oracle import Oracle
 from curation.outputs import PlannerOutputs, load_outputs, save_outputs
+from curation.planner import progress_kw
 from curation.pool import Pool
 from curation.pool.rules import DEFAULT_TAU_C
 from curation.runlock import run_folder_lock
@@ -320,7 +321,8 @@ class ActiveLearningLoop:
                     out = self._predict(fitted, self.train, targets)
                     save_outputs(opath, out)
             return fitted, evals, out
-        fitted = self.planner.fit(self.train, labeled, self.oracle, seed=fit_seed(self.config.seed, k))
+        fitted = self.planner.fit(self.train, labeled, self.oracle, seed=fit_seed(self.config.seed, k),
+                                  **progress_kw(self.planner.fit, self.progress))
         evals, plans, perception = {}, {}, {}
         for name, split in self.evals.items():
             o = self._predict(fitted, split, split.clip_ids)
@@ -350,7 +352,7 @@ class ActiveLearningLoop:
     def _predict(self, fitted, pool: Pool, clip_ids) -> PlannerOutputs:
         if self.engine is not None:
             return self.engine.predict(fitted, pool, clip_ids)
-        return fitted.predict(pool, clip_ids)
+        return fitted.predict(pool, clip_ids, **progress_kw(fitted.predict, self.progress))
 
     # ------------------------------------------------------------------ selection
     def _inputs(self, outputs: PlannerOutputs | None) -> strategies.Inputs:

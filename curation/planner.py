@@ -39,6 +39,16 @@ def available_planners() -> dict[str, object]:
     return {ep.name: ep for ep in entry_points(group="activead.planners")}
 
 
+def progress_kw(method, progress: bool) -> dict:
+    """``{"progress": progress}`` when a planner's ``fit`` / ``predict`` takes that keyword (the
+    built-in planners do; a team's own planner need not), else ``{}``."""
+    import inspect
+    try:
+        return {"progress": progress} if "progress" in inspect.signature(method).parameters else {}
+    except (TypeError, ValueError):
+        return {}
+
+
 def get_planner(name: str, **kwargs) -> Planner:
     eps = available_planners()
     if name not in eps:

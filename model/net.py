@@ -156,7 +156,7 @@ class AgentBEVNet(BEVNet):
     def forward(self, bev: torch.Tensor, ego: torch.Tensor) -> dict[str, torch.Tensor]:
         out = super().forward(bev, ego)
         f, heat, anchor = out["feat"], out["heat"], out["plan"]
-        B, G, K, N = f.shape[0], f.shape[-1], self.modes, self.n_agents
+        B, G, N = f.shape[0], f.shape[-1], self.n_agents
         # --- the anchor path of each command: waypoints and the midpoints before them
         a = anchor.detach()
         prev = torch.cat([torch.zeros_like(a[:, :, :1]), a[:, :, :-1]], 2)

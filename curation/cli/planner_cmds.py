@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import inspect
 import time
 from typing import Annotated
 
@@ -13,7 +12,7 @@ from curation.cli.common import DataRoot, Splits, Version, open_pool
 from curation.engine.cli import EngineOpt, RayAddressOpt
 from curation.errors import ActiveADError
 from curation.io import dumps
-from curation.planner import checkpoint_planner
+from curation.planner import checkpoint_planner, progress_kw
 
 Out = Annotated[str, typer.Option("--out", help="File to write (atomically).")]
 Device = Annotated[str, typer.Option("--device", help="auto | cpu | cuda (auto: CUDA when present).")]
@@ -70,7 +69,7 @@ def train(out: Out,
                                                  if i in split_pool.clip_slices]
     if not ids:
         raise ActiveADError(f"no labeled clip of split '{split}' to train on")
-    kw = {"progress": progress} if "progress" in inspect.signature(p.fit).parameters else {}
+    kw = progress_kw(p.fit, progress)
     oracle = Oracle(pool)
     t0 = time.perf_counter()
     fitted = p.fit(pool, ids, oracle, seed, **kw)
@@ -97,7 +96,7 @@ def predict(checkpoint: Annotated[str, typer.Option("--checkpoint", help="Checkp
         raise ActiveADError(f"{checkpoint}: no planner name recorded; pass --planner")
     fitted = make_planner(name, **planner_options(device=device)).load(checkpoint)
     pool = open_pool(dataroot, version, splits).split(split)
-    kw = {"progress": progress} if "progress" in inspect.signature(fitted.predict).parameters else {}
+    kw = progress_kw(fitted.predict, progress)
     t0 = time.perf_counter()
     if engine == "local" and ray_address is None:
         o = fitted.predict(pool, pool.clip_ids, **kw)
