@@ -366,6 +366,41 @@ class Benchmark:
                 out.append(("full", 1.0, int(seed), split, os.path.join(self._full_dir(seed), f"plans_{split}.npz")))
         return out
 
+    def fill_realised(self) -> int:
+        """``extra["realised"]`` for the runs that lack it (benchmarks of versions before the loop
+        recorded it): each round's labeled set from its ``state.json``, its key frames and the
+        Oracle's box count, exactly what the loop records (:meth:`curation.loop.Loop.realised`).
+        No training. Returns the number of (run, budget) cells added."""
+        from curation.pool.jsontable import load_json
+        train = self.pool.split("train")
+        oracle = Oracle(self.pool, free_splits=("train",))    # counting, not revealing: nothing is paid
+        have = self.extra.setdefault("realised", {})
+        added = 0
+        for s in self.preset.strategies:
+            for seed in self.preset.seeds:
+                rdir = os.path.join(self.out, "runs", s, f"seed{seed}", "rounds")
+                for r, b in enumerate(self.preset.budgets_of(s)):
+                    path = os.path.join(rdir, f"{r:02d}", "state.json")
+                    if f"{b:g}" in have.get(f"{s}/seed{seed}", {}) or not os.path.exists(path):
+                        continue
+                    state = load_json(path, "round state")
+                    entries = state.get("labeled") if isinstance(state, dict) else None
+                    if not isinstance(entries, list):
+                        raise ActiveADError(f"{path}: field 'labeled' is not a list")
+                    labeled = [e.get("id") if isinstance(e, dict) else e for e in entries]
+                    unknown = [c for c in labeled if not isinstance(c, str) or c not in train.clip_slices]
+                    if unknown:
+                        raise ActiveADError(f"{path}: field 'labeled' names clip {unknown[0]!r}, not a train clip of this pool")
+                    have.setdefault(f"{s}/seed{seed}", {})[f"{b:g}"] = {
+                        "clips": len(labeled), "frames": int(train.clips.loc[labeled, "n_frames"].sum()),
+                        "boxes": int(oracle.box_counts(labeled).sum()) if labeled else 0}
+                    added += 1
+        if not have:
+            self.extra.pop("realised")
+        if added:
+            self._save()
+        return added
+
     def fill_evaluations(self) -> int:
         """Rows of every kernel in :data:`EVALUATIONS` and of :data:`PERCEPTION` that are missing,
         computed from what each round keeps (no training): the saved plans, and the round's

@@ -212,6 +212,7 @@ def bench(out: Annotated[str, typer.Option("--out", help="Benchmark folder (resu
     with run_folder_lock(b.out):  # one benchmark at a time in a folder
         if report_only:  # no training; rows of a metric kernel that is missing come from the saved plans
             b.fill_evaluations()
+            b.fill_realised()  # benchmarks older than the record: the labeled sets' realised boxes
             results = b.rows
         else:
             results = b.run()

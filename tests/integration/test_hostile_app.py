@@ -159,8 +159,10 @@ def test_a_second_loop_on_a_running_folder_stops_at_once(pool_root, tmp_path):
     env = {**os.environ, "ACTIVEAD_HOME": str(home), "ACTIVEAD_TORCH_THREADS": "1", "OMP_NUM_THREADS": "1"}
     common = ["--strategy", "random", "--planner", "ego-mlp", "--epochs", "3000", "--schedule", "0.3,0.6,1.0",
               "--dataroot", pool_root, "--version", VERSION, "--out", out]
+    # the first loop's console goes to files: it prints training bars, which would fill an unread pipe
+    log_out, log_err = open(tmp_path / "first.out", "w"), open(tmp_path / "first.err", "w")
     first = subprocess.Popen([sys.executable, "-c", "from curation.cli import main; main()", "loop", *common],
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                             stdout=log_out, stderr=log_err, text=True, env=env)
     try:
         lock = os.path.join(out, ".activead.lock")
         deadline = time.monotonic() + 60
@@ -172,10 +174,12 @@ def test_a_second_loop_on_a_running_folder_stops_at_once(pool_root, tmp_path):
         lines = second.stderr.strip().splitlines()
         assert second.returncode == 2 and len(lines) == 1 and "Traceback" not in second.stderr
         assert f"another activead run holds this folder by pid {first.pid}" in lines[0]
-        assert first.wait(timeout=300) == 0, first.stderr
+        assert first.wait(timeout=300) == 0, (tmp_path / "first.err").read_text()[-2000:]
     finally:
         if first.poll() is None:
             first.kill()
             first.wait()
+        log_out.close()
+        log_err.close()
     assert sorted(os.listdir(os.path.join(out, "rounds"))) == ["00", "01", "02"]
     assert not [n for n in os.listdir(os.path.join(out, "rounds")) if ".tmp" in n]
