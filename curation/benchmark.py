@@ -23,7 +23,7 @@ import numpy as np
 import pandas as pd
 
 from curation.errors import ActiveADError
-from curation.loop import PERCEPTION_FILE, LoopConfig, budgets, fit_seed, plans_only, run_loop
+from curation.loop import PERCEPTION_FILE, LoopConfig, budgets, fit_seed, plans_only, realised_cost, run_loop
 from curation.oracle import Oracle
 from curation.outputs import load_outputs, save_outputs
 from curation.pool import Pool
@@ -368,8 +368,8 @@ class Benchmark:
 
     def fill_realised(self) -> int:
         """``extra["realised"]`` for the runs that lack it (benchmarks of versions before the loop
-        recorded it): each round's labeled set from its ``state.json``, its key frames and the
-        Oracle's box count, exactly what the loop records (:meth:`curation.loop.Loop.realised`).
+        recorded it): each round's labeled set from its ``state.json``, costed by
+        :func:`curation.loop.realised_cost`, as the loop records it.
         No training. Returns the number of (run, budget) cells added."""
         from curation.pool.jsontable import load_json
         train = self.pool.split("train")
@@ -391,9 +391,7 @@ class Benchmark:
                     unknown = [c for c in labeled if not isinstance(c, str) or c not in train.clip_slices]
                     if unknown:
                         raise ActiveADError(f"{path}: field 'labeled' names clip {unknown[0]!r}, not a train clip of this pool")
-                    have.setdefault(f"{s}/seed{seed}", {})[f"{b:g}"] = {
-                        "clips": len(labeled), "frames": int(train.clips.loc[labeled, "n_frames"].sum()),
-                        "boxes": int(oracle.box_counts(labeled).sum()) if labeled else 0}
+                    have.setdefault(f"{s}/seed{seed}", {})[f"{b:g}"] = realised_cost(train, oracle, labeled)
                     added += 1
         if not have:
             self.extra.pop("realised")

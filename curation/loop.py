@@ -157,6 +157,15 @@ def _hash(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:20]
 
 
+def realised_cost(train: Pool, oracle: Oracle, labeled: list[str]) -> dict:
+    """What the labeled clips cost once labeled: {"clips", "frames" (key frames), "boxes" (the
+    Oracle's count on them)}."""
+    if not labeled:
+        return {"clips": 0, "frames": 0, "boxes": 0}
+    return {"clips": len(labeled), "frames": int(train.clips.loc[labeled, "n_frames"].sum()),
+            "boxes": int(oracle.box_counts(labeled).sum())}
+
+
 class ActiveLearningLoop:
     """Algorithm 1. ``planner`` is any curation.planner.Planner; ``sensor_inputs`` (optional) is a
     callable (pool, clip_ids) -> (F, C, H, W) rasters of every key frame, needed by VAAL and by
@@ -386,11 +395,7 @@ class ActiveLearningLoop:
                                  inputs, self.oracle)
 
     def realised(self, labeled: list[str]) -> dict:
-        """What the labeled clips cost once labeled: clips, key frames and boxes (the Oracle's count)."""
-        if not labeled:
-            return {"clips": 0, "frames": 0, "boxes": 0}
-        return {"clips": len(labeled), "frames": int(self.train.clips.loc[labeled, "n_frames"].sum()),
-                "boxes": int(self.oracle.box_counts(labeled).sum())}
+        return realised_cost(self.train, self.oracle, labeled)
 
     def _rasters(self):
         if self.sensor_inputs is None:

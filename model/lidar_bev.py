@@ -346,19 +346,15 @@ class LidarBEVPlanner:
             targets = build_targets(labels.take(lrows), cfg)          # frames in this pool's order
         else:
             targets = empty_targets(len(rows), cfg)
-        labeled = np.ones(len(rows), np.float32)
         free = unlabeled_same_split(pool, ids) if cfg.plan_unlabeled else []
         if free:                                                       # their frames after the labeled ones
-            ids = ids + free
             frows = pool.frame_rows(free)
-            targets = {k: np.concatenate([v, e]) for (k, v), e in
-                       zip(targets.items(), empty_targets(len(frows), cfg).values())}
-            rows = np.concatenate([rows, frows])
-            labeled = np.concatenate([labeled, np.zeros(len(frows), np.float32)])
+            none = empty_targets(len(frows), cfg)
+            targets = {k: np.concatenate([v, none[k]]) for k, v in targets.items()}
+            targets["labeled"] = np.repeat(np.array([1, 0], np.float32), [len(rows), len(frows)])
+            ids, rows = ids + free, np.concatenate([rows, frows])
         bev = torch.from_numpy(load_bev(pool, ids, cfg.bev, progress=progress))
         tg = {k: torch.from_numpy(v) for k, v in targets.items()}
-        if free:
-            tg["labeled"] = torch.from_numpy(labeled)
         tg["ego"] = torch.from_numpy(ego_state(pool, rows))
         tg["cmd"] = torch.from_numpy(pool.command_index[rows].astype(np.int64))
         tg["ego_fut"] = torch.from_numpy(pool.ego_fut[rows].astype(np.float32))

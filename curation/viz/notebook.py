@@ -268,10 +268,9 @@ def select_by_command(pool, strategy: str, n: int, labeled=(), outputs=None, see
 def predict(fitted, pool, clip_ids, progress: bool = True):
     """``fitted.predict(pool, clip_ids)``, with its progress bar (BEV cache, frames) on stderr, the
     app's console, where the planner's predict takes ``progress``."""
-    import inspect
+    from curation.planner import progress_kw
 
-    kw = {"progress": progress} if "progress" in inspect.signature(fitted.predict).parameters else {}
-    return fitted.predict(pool, list(clip_ids), **kw)
+    return fitted.predict(pool, list(clip_ids), **progress_kw(fitted.predict, progress))
 
 
 def check_choice(key: str, value, choices) -> None:
