@@ -15,6 +15,7 @@ its location, or mapped to ``None`` by :func:`json_safe` where a value is missin
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import json
 import math
@@ -186,10 +187,16 @@ def atomic_write_many(items: list[tuple[str, bytes]]) -> None:
 
 
 @contextlib.contextmanager
-def atomic_dir(path: str) -> Iterator[str]:
+def atomic_dir(path: str, exists: str = "replace") -> Iterator[str]:
     """A fresh private folder ``<path>.tmp-<random>`` beside ``path`` (mkdtemp: exclusive, never a
-    planted one); on a clean exit it replaces ``path`` (an existing ``path`` folder is removed first),
-    on any error it is removed."""
+    planted one); on a clean exit it becomes ``path``, on any error it is removed.
+
+    ``exists`` says what happens when a ``path`` folder is there at publish time: ``"replace"`` removes
+    it first; ``"keep"`` keeps it and drops the new folder. ``"keep"`` is for content-addressed folders
+    (a cache keyed by a hash of its inputs), where two processes may publish the same key at once and
+    either copy is the right one."""
+    if exists not in ("replace", "keep"):
+        raise ValueError(f"atomic_dir: exists must be 'replace' or 'keep', not {exists!r}")
     p = os.path.abspath(str(path))
     parent = os.path.dirname(p)
     try:
@@ -199,9 +206,14 @@ def atomic_dir(path: str) -> Iterator[str]:
         raise _cannot(path, e) from None
     try:
         yield tmp
-        if os.path.isdir(p) and not os.path.islink(p):
+        if exists == "replace" and os.path.isdir(p) and not os.path.islink(p):
             shutil.rmtree(p)
-        os.replace(tmp, p)
+        try:
+            os.replace(tmp, p)
+        except OSError as e:
+            if exists != "keep" or e.errno not in (errno.ENOTEMPTY, errno.EEXIST) or not os.path.isdir(p):
+                raise
+            shutil.rmtree(tmp, ignore_errors=True)  # another writer published the same key first
     except OSError as e:
         shutil.rmtree(tmp, ignore_errors=True)
         raise _cannot(path, e) from None

@@ -343,19 +343,19 @@ class ActiveLearningLoop:
                 perception[name] = perception_metrics(o, labels)
         out = self._predict(fitted, self.train, targets) if need_outputs else None
         if cdir:
-            tmp = f"{cdir}.tmp-{os.getpid()}"
-            os.makedirs(tmp, exist_ok=True)
-            fitted.save(os.path.join(tmp, "planner.ckpt"))
-            if out is not None:
-                save_outputs(os.path.join(tmp, out_name), out)
-            for name, p in plans.items():
-                save_outputs(os.path.join(tmp, f"plans_{name}.npz"), p)
-                atomic_write_json(os.path.join(tmp, PERCEPTION_FILE.format(split=name)), json_safe(perception[name]))
-            stored = evals[self.config.eval_split] if not self.config.extra_eval_splits else {"by_split": evals}
-            atomic_write_json(os.path.join(tmp, "metrics.json"), stored, indent=1)
-            if os.path.exists(cdir):
-                shutil.rmtree(cdir)
-            os.replace(tmp, cdir)
+            if os.path.isdir(cdir) and not os.path.exists(os.path.join(cdir, "metrics.json")):
+                shutil.rmtree(cdir, ignore_errors=True)  # an incomplete entry (an older layout): redone
+            # keyed by its inputs: a parallel benchmark task that published the same key first wins
+            with atomic_dir(cdir, exists="keep") as tmp:
+                fitted.save(os.path.join(tmp, "planner.ckpt"))
+                if out is not None:
+                    save_outputs(os.path.join(tmp, out_name), out)
+                for name, p in plans.items():
+                    save_outputs(os.path.join(tmp, f"plans_{name}.npz"), p)
+                    atomic_write_json(os.path.join(tmp, PERCEPTION_FILE.format(split=name)),
+                                      json_safe(perception[name]))
+                stored = evals[self.config.eval_split] if not self.config.extra_eval_splits else {"by_split": evals}
+                atomic_write_json(os.path.join(tmp, "metrics.json"), stored, indent=1)
         return fitted, evals, out
 
     def _predict(self, fitted, pool: Pool, clip_ids) -> PlannerOutputs:

@@ -123,6 +123,27 @@ def test_atomic_dir_replaces_a_folder(tmp_path):
     assert sorted(os.listdir(d)) == ["state.json"] and _tmps(tmp_path) == []
 
 
+def test_atomic_dir_keep_lets_the_first_publisher_of_a_key_win(tmp_path):
+    """Two benchmark workers that train the same round publish the same content-addressed cache key;
+    the second one to finish keeps the first's folder instead of failing with 'Directory not empty'
+    (the CI failure of stop 19)."""
+    d = tmp_path / "d66b33e734b4fe4df565"
+    with atomic_dir(str(d), exists="keep") as tmp:
+        (tmp_path / "other").mkdir()                       # the other worker finishes first ...
+        (tmp_path / "other" / "metrics.json").write_text("first")
+        os.replace(tmp_path / "other", d)
+        with open(os.path.join(tmp, "metrics.json"), "w") as f:
+            f.write("second")
+    assert (d / "metrics.json").read_text() == "first" and _tmps(tmp_path) == []
+    with atomic_dir(str(d), exists="replace") as tmp:    # the default still replaces
+        with open(os.path.join(tmp, "metrics.json"), "w") as f:
+            f.write("third")
+    assert (d / "metrics.json").read_text() == "third" and _tmps(tmp_path) == []
+    with pytest.raises(ValueError, match="exists"):
+        with atomic_dir(str(d), exists="merge"):
+            pass
+
+
 def test_json_never_carries_nan(tmp_path):
     obj = {"a": [1.0, {"b": math.nan}], "c": 2}
     assert first_nonfinite(obj) == "a[1].b"
