@@ -1,0 +1,36 @@
+"""Usage errors print as one line on stderr, exit 2: the option and the value they name, no box."""
+
+import sys
+
+import pytest
+
+from curation.cli import main
+
+CASES = [
+    (["bench", "--out", "x", "--epochs", "0"], ["activead bench: error:", "'--epochs'", "greater than or equal to 1"]),
+    (["bench"], ["activead bench: error:", "Missing option '--out'"]),
+    (["loop", "--nope"], ["activead loop: error:", "No such option: --nope"]),
+    (["nosuch"], ["activead: error:", "No such command 'nosuch'"]),
+]
+
+
+def _run(args, monkeypatch, capsys) -> tuple[int, str, str]:
+    monkeypatch.setattr(sys, "argv", ["activead", *args])
+    with pytest.raises(SystemExit) as e:
+        main()
+        raise SystemExit(0)
+    out = capsys.readouterr()
+    return e.value.code, out.out, out.err
+
+
+@pytest.mark.parametrize(("args", "wanted"), CASES, ids=[" ".join(c[0]) for c in CASES])
+def test_a_usage_error_is_one_line(args, wanted, monkeypatch, capsys):
+    code, _, err = _run(args, monkeypatch, capsys)
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1, err
+    assert all(w in lines[0] for w in wanted) and "╭" not in err and "Traceback" not in err, lines[0]
+
+
+def test_help_still_prints_and_exits_0(monkeypatch, capsys):
+    code, out, _ = _run(["bench", "--help"], monkeypatch, capsys)
+    assert code == 0 and "--budget-unit" in out
