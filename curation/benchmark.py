@@ -156,6 +156,17 @@ def sample_pool(pool: Pool, max_train: int | None, max_val: int | None, seed: in
     return pool.subset(keep)
 
 
+def check_run_options(jobs: int, engine: str, ray_address: str | None) -> tuple[int, str]:
+    """``--jobs`` and ``--engine`` checked (one line each, before a pool is opened); returns (jobs,
+    engine), where ``ray_address`` implies ray."""
+    if jobs < 1:
+        raise ActiveADError(f"--jobs must be >= 1, got {jobs}")
+    eng = "ray" if ray_address else engine
+    if eng not in ("local", "ray"):
+        raise ActiveADError(f"--engine must be local or ray, got '{engine}'")
+    return int(jobs), eng
+
+
 class Benchmark:
     """Runs a preset's tasks (one loop per strategy and seed, the 100 % planner, the γ sweep).
 
@@ -168,12 +179,8 @@ class Benchmark:
     def __init__(self, pool: Pool, out_dir: str, preset: Preset, planner_factory, sensor_inputs=None,
                  progress: bool = True, log=print, jobs: int = 1, engine: str = "local",
                  ray_address: str | None = None):
-        if jobs < 1:
-            raise ActiveADError(f"--jobs must be >= 1, got {jobs}")
-        self.jobs = int(jobs)
-        self.engine, self.ray_address = ("ray" if ray_address else engine), ray_address  # the address implies ray
-        if self.engine not in ("local", "ray"):
-            raise ActiveADError(f"--engine must be local or ray, got '{engine}'")
+        self.jobs, self.engine = check_run_options(jobs, engine, ray_address)
+        self.ray_address = ray_address
         self.pool = sample_pool(pool, preset.max_train, preset.max_val, eval_splits=preset.eval_splits)
         self.out, self.preset, self.make_planner = os.path.abspath(out_dir), preset, planner_factory
         self.sensor_inputs, self.progress, self.log = sensor_inputs, progress, log

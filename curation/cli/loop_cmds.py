@@ -197,6 +197,7 @@ def bench(out: Annotated[str, typer.Option("--out", help="Benchmark folder (resu
         pr = replace(pr, budgets=B.parse_fractions(budgets_))
     if budget_unit != "clips" or cost_csv or cost_constant or box_score is not None or cost_fill:
         pr = replace(pr, cost=loop_cost_fields(budget_unit, cost_csv, cost_constant, box_score, cost_fill))
+    B.check_run_options(jobs, engine, ray_address)  # before the pool opens
     options = {**pr.planner_params, **planner_options(device=device)}  # the planner config of every task
     probe = make_planner(pr.planner, **options)  # a bad --device or planner option: one line, before the pool opens
     pool = open_pool(dataroot, version, splits, None, DEFAULT_TAU_C)

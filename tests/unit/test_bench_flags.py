@@ -37,6 +37,17 @@ def test_bad_bench_flags_one_line(dataset, tmp_path, flag, value, needle):
     assert not out.exists() or not os.listdir(out)  # nothing trained, nothing written
 
 
+@pytest.mark.parametrize("args,needle", [
+    (["--engine", "bogus"], "--engine must be local or ray, got 'bogus'"),
+    (["--jobs", "0"], "--jobs must be >= 1, got 0"),
+])
+def test_bad_engine_or_jobs_is_refused_before_the_pool_opens(tmp_path, args, needle):
+    """A dataroot that does not exist: the engine's error comes first, so it was checked before the pool."""
+    r = run_cli("bench", "--dataroot", str(tmp_path / "missing"), "--version", "v1.0-mini", "--out",
+                str(tmp_path / "b"), *args)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and needle in r.stderr, r.stderr
+
+
 def test_parsers_accept_good_values(pool):
     assert parse_fractions("0.1, 0.2,0.3") == (0.1, 0.2, 0.3)
     assert parse_strategies("random,activead-plus") == ("random", "activead-plus")
