@@ -8,7 +8,7 @@
 #
 # Options: --device cuda|cpu (default: cuda when `torch.cuda.is_available()`, else cpu; with cuda the
 # same training and inference also run with --device cpu for the comparison, unless --no-cpu),
-# --planner NAME (default agent-bev), --epochs N (planner default if unset), --dataroot D --version V
+# --planner NAME (default lidar-bev, the benchmark's), --epochs N (planner default if unset), --dataroot D --version V
 # (default: the embedded default pool), --out DIR (default bench/out/gpu-<date>), --no-quick (skip
 # the quick preset), --eval-split S (passed to the quick preset; a pool without a test split needs val). Prints one line per timed step and a summary table (device, card, train s,
 # inference frames/s; train s is the wall time of `activead train`, pool loading and BEV cache
@@ -18,7 +18,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 AD=(.venv/bin/activead)
-DEVICE="" PLANNER=agent-bev EPOCHS="" OUT="bench/out/gpu-$(date -u +%Y-%m-%d)" CPU=1 QUICK=1 POOL=() EVAL=()
+DEVICE="" PLANNER=lidar-bev EPOCHS="" OUT="bench/out/gpu-$(date -u +%Y-%m-%d)" CPU=1 QUICK=1 POOL=() EVAL=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --device) DEVICE=$2; shift 2 ;;
