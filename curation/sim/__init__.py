@@ -41,19 +41,18 @@ def build_pool(out: str, clips: int = 1000, seed: int = 0, workers: int = 1, pro
 def build_default_pool(root: str, progress: bool = True) -> None:
     """Build the default 1,000-clip pool into ``root`` (version v1.0-sim) and mark it complete.
 
-    Built in a temporary sibling folder and renamed, so an interrupted build never looks complete.
+    Built in a private sibling folder (:func:`curation.io.atomic_dir`) and renamed: :func:`build_pool`
+    writes the completion marker last, so ``root`` is either absent or a complete pool. A ``root``
+    without the marker (an interrupted build of an older version) is removed first; one that another
+    process built while this one ran is kept (same seed, same pool).
     """
+    from curation.io import atomic_dir
     from curation.pool.default import COMPLETE_MARKER, DEFAULT_VERSION
 
     root = os.path.abspath(str(root))
-    parent = os.path.dirname(root)
-    os.makedirs(parent, exist_ok=True)
-    tmp = f"{root}.building-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    build_pool(tmp, clips=1000, seed=0, workers=max(1, min(os.cpu_count() or 1, 8)), progress=progress,
-               version=DEFAULT_VERSION)
-    if os.path.exists(root):
+    if os.path.isdir(root) and not os.path.exists(os.path.join(root, COMPLETE_MARKER)):
         shutil.rmtree(root)
-    os.replace(tmp, root)
-    with open(os.path.join(root, COMPLETE_MARKER), "w") as f:
-        f.write("v1.0-sim clips=1000 seed=0\n")
+    with atomic_dir(root, exists="keep") as tmp:
+        os.chmod(tmp, 0o755)  # mkdtemp makes it 0700; the pool is read by whoever may read the cache
+        build_pool(tmp, clips=1000, seed=0, workers=max(1, min(os.cpu_count() or 1, 8)), progress=progress,
+                   version=DEFAULT_VERSION)
