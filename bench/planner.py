@@ -5,8 +5,8 @@
     .venv/bin/python bench/planner.py --out P.json --curve-budgets 0.1,1.0 --curve-steps 250,500,1000,2000
     .venv/bin/python bench/planner.py --builder --out /tmp/p.json --epochs 1                # tests/builder.py's pool
 
-Planners (``--planners``): constant-velocity, ego-mlp, lidar-bev, agent-bev, and lidar-bev-nolabels /
-agent-bev-nolabels (trained with the plan loss only, ``labels: false``: no boxes or agent futures
+Planners (``--planners``): constant-velocity, ego-mlp, lidar-bev, agent-bev, motion-bev, and
+lidar-bev-nolabels / agent-bev-nolabels / motion-bev-nolabels (trained with the plan loss only, ``labels: false``: no boxes or agent futures
 revealed), and lidar-bev-free (``plan_unlabeled: true``: the plan loss also on the unlabeled train
 clips, whose recorded trajectories cost nothing; boxes only for the budget's clips).
 Budgets are fractions of the train split: 1.0 is every clip, below it a random choice of
@@ -41,8 +41,10 @@ VARIANTS = {
     "agent-bev-nolabels": ("agent-bev", {"labels": False}),
     "lidar-bev-nolabels": ("lidar-bev", {"labels": False}),
     "lidar-bev-free": ("lidar-bev", {"plan_unlabeled": True}),
+    "motion-bev": ("motion-bev", {}),
+    "motion-bev-nolabels": ("motion-bev", {"labels": False}),
 }
-LEARNED_EPOCHS = ("lidar-bev", "agent-bev")    # the planners --epochs applies to
+LEARNED_EPOCHS = ("lidar-bev", "agent-bev", "motion-bev")    # the planners --epochs applies to
 METRICS = [f"{m}_{h}" for m in ("L2", "col") for h in ("1s", "2s", "3s", "avg")]
 
 

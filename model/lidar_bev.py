@@ -3,7 +3,8 @@
 Training reads boxes and agent futures only through the Oracle (``reveal``) and the recorded ego
 trajectory from the Pool. Losses: CenterNet focal loss on per-class centre heatmaps, L1 on box
 offset / log size / yaw, winner-takes-all L1 + cross-entropy over K motion modes, L1 on the plan
-of the recorded command (VAD's convention); with ``labels=False`` only the plan loss (nothing is
+of the recorded command (VAD's convention), and with ``velocity`` L1 on each agent's velocity (its
+next key frame's displacement / 0.5 s, m/s); with ``labels=False`` only the plan loss (nothing is
 revealed). With ``plan_unlabeled=True`` the plan loss also reads every unlabeled clip of the pool
 given to ``fit`` that shares a split with the labeled ones: a recorded ego trajectory costs no
 annotation, so only the perception losses are limited to the labeled clips (DESIGN.md §5). AdamW, cosine schedule over max(epochs × batches, min_steps) optimiser steps, lr 2e-3,
@@ -63,13 +64,18 @@ class LidarBEVConfig:
     min_steps: int = 0             # optimiser steps at least (steps = max(epochs × batches, min_steps))
     labels: bool = True            # False: the plan loss only, no boxes or agent futures revealed
     plan_unlabeled: bool = False   # True: the plan loss on the unlabeled clips too (their trajectories are free)
+    velocity: bool = False         # a velocity head (m/s) on the agents, L1 on their next-key-frame displacement / 0.5 s
+    vel_weight: float = 0.2        # the velocity loss's weight
+    agent_plan: int = 0            # > 0: the plan head also reads this many top detections (centre, class, score, velocity)
+    plan_score: float = 0.3        # ... those scoring at least this
     device: str = "auto"           # auto | cpu | cuda (run time only; not saved in checkpoints)
 
     #: what a checkpoint's config may hold (curation.planner.checked_config), inclusive
     BOUNDS = {"epochs": (1, 100_000), "batch_size": (1, 65_536), "lr": (0, 10), "weight_decay": (0, 10),
               "plan_lr_mult": (0, 10_000), "width": (1, 256), "modes": (1, 64), "max_agents": (1, 4096),
               "frame_stride": (1, 10_000), "score_min": (0, 1), "top_k": (1, 4096), "half_range": (1, 500),
-              "resolution": (0.01, 10), "history": (0, 16), "min_steps": (0, 10_000_000),
+              "resolution": (0.01, 10), "history": (0, 16), "min_steps": (0, 10_000_000), "agent_plan": (0, 256), "vel_weight": (0, 100),
+              "plan_score": (0, 1),
               "BEV grid cells per side (2·half_range/resolution)":
                   (lambda c: 2 * c["half_range"] / c["resolution"], STRIDE, MAX_GRID)}
 
@@ -141,7 +147,8 @@ def plan_loss(out: dict, batch: dict) -> torch.Tensor:
     return ((plan - batch["ego_fut"]).abs().sum(-1) * pm).sum() / pm.sum().clamp(min=1)
 
 
-def losses(out: dict, batch: dict, modes: int, agent_heads, labels: bool = True) -> dict[str, torch.Tensor]:
+def losses(out: dict, batch: dict, modes: int, agent_heads, labels: bool = True,
+           vel_weight: float = 0.2) -> dict[str, torch.Tensor]:
     """The training losses of a batch; ``batch["labeled"]`` (B,) float, where present, limits the
     heatmap loss to labeled frames (unlabeled frames carry no agents, so the other agent losses
     skip them already)."""
@@ -171,7 +178,12 @@ def losses(out: dict, batch: dict, modes: int, agent_heads, labels: bool = True)
     l_cls = (F.cross_entropy(logits.reshape(-1, modes), best.reshape(-1), reduction="none") * has.reshape(-1)).sum() / nh
     l_plan = plan_loss(out, batch)
     total = focal + l_box + 0.2 * l_mot + 0.5 * l_cls + l_plan
-    return {"total": total, "heat": focal, "box": l_box, "motion": l_mot, "mode": l_cls, "plan": l_plan}
+    ls = {"heat": focal, "box": l_box, "motion": l_mot, "mode": l_cls, "plan": l_plan}
+    if "vel" in heads:                    # the next key frame's displacement / 0.5 s, where it is known
+        vm = valid * batch["mmask"][:, :, 0]
+        ls["vel"] = ((heads["vel"] - batch["mot"][:, :, 0] / 0.5).abs().sum(-1) * vm).sum() / vm.sum().clamp(min=1)
+        total = total + vel_weight * ls["vel"]
+    return {"total": total, **ls}
 
 
 def unlabeled_same_split(pool: Pool, labeled_ids) -> list[str]:
@@ -320,11 +332,12 @@ class LidarBEVPlanner:
         return asdict(self.config)
 
     def make_net(self, cfg) -> BEVNet:
-        return BEVNet(cfg.width, cfg.modes)
+        return BEVNet(cfg.width, cfg.modes, velocity=cfg.velocity, agent_plan=cfg.agent_plan,
+                      half_range=cfg.half_range, cell_m=cfg.resolution * STRIDE, agent_score=cfg.plan_score)
 
     def loss_fn(self, cfg, net):
         """``(out, batch) -> dict`` of losses with "total"."""
-        return lambda out, batch: losses(out, batch, cfg.modes, net.agent_heads, cfg.labels)
+        return lambda out, batch: losses(out, batch, cfg.modes, net.agent_heads, cfg.labels, cfg.vel_weight)
 
     def sensor_inputs(self, pool: Pool, clip_ids) -> np.ndarray:
         """The planner's raw input for label-free baselines (VAAL, ActiveFT's encoder): the cached BEV

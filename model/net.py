@@ -62,12 +62,17 @@ class BEVNet(nn.Module):
     feat (B, c, S/4, S/4); heat (B, 3, S/4, S/4) logits; plan (B, 3, 6, 2) m (constant velocity
     plus learned residuals from the ego state and from the BEV feature with the ego state); embedding (B, 128), the pooled 4 × 4 feature the plan head reads.
     ``agent_heads(feat at cells)`` gives box (N, 6), motion (N, K, 6, 2) m cumulative from the
-    centre and mode logits (N, K)."""
+    centre and mode logits (N, K), and with ``velocity`` vel (N, 2) m/s. With ``agent_plan`` = n > 0
+    the plan head also reads :meth:`encode_agents` (the n top detections; ``cell_m``, ``half_range``
+    place them, m)."""
 
-    def __init__(self, width: int = 16, modes: int = 6, in_ch: int = 8, motion_scale: float = 5.0):
+    def __init__(self, width: int = 16, modes: int = 6, in_ch: int = 8, motion_scale: float = 5.0,
+                 velocity: bool = False, agent_plan: int = 0, half_range: float = 32.0, cell_m: float = 2.0,
+                 agent_score: float = 0.3):
         super().__init__()
         c = width
-        self.modes, self.motion_scale = modes, motion_scale
+        self.modes, self.motion_scale, self.velocity = modes, motion_scale, velocity
+        self.n_plan_agents, self.half_range, self.cell_m, self.agent_score = agent_plan, half_range, cell_m, agent_score
         self.stem = _conv(in_ch, c, stride=2, k=2)
         self.s1 = _conv(c, c)
         self.s2 = nn.Sequential(_conv(c, 2 * c, stride=2), _conv(2 * c, 2 * c))
@@ -75,9 +80,13 @@ class BEVNet(nn.Module):
         self.fuse = _conv(3 * c, c, k=1)
         self.heat = nn.Conv2d(c, N_CLASSES, 1)
         nn.init.constant_(self.heat.bias, -math.log((1 - 0.1) / 0.1))
-        self.agent = nn.Sequential(nn.Linear(c, 64), nn.ReLU(inplace=True), nn.Linear(64, N_BOX + modes * 13))
+        self.agent = nn.Sequential(nn.Linear(c, 64), nn.ReLU(inplace=True), nn.Linear(64, N_BOX + modes * 13 + 2 * velocity))
         self.squeeze = nn.Sequential(nn.Conv2d(2 * c, 8, 1), nn.ReLU(inplace=True), nn.AdaptiveAvgPool2d(4))
-        self.plan = nn.Sequential(nn.Linear(8 * 16 + 6, 128), nn.ReLU(inplace=True), nn.Linear(128, 36))
+        n_enc = 64 if agent_plan else 0
+        if agent_plan:      # DeepSets over the top detections: position, class, score, velocity (detached)
+            self.agent_enc = nn.Sequential(nn.Linear(2 + N_CLASSES + 1 + 2 + 6, 64), nn.ReLU(inplace=True),
+                                           nn.Linear(64, 64))
+        self.plan = nn.Sequential(nn.Linear(8 * 16 + 6 + n_enc, 128), nn.ReLU(inplace=True), nn.Linear(128, 36))
         self.ego_plan = nn.Sequential(nn.Linear(6, 64), nn.ReLU(inplace=True), nn.Linear(64, 64), nn.ReLU(inplace=True),
                                       nn.Linear(64, 36))
         for head in (self.plan, self.ego_plan):
@@ -90,22 +99,46 @@ class BEVNet(nn.Module):
         f2 = self.s2(f1)
         emb = self.squeeze(f2).flatten(1)             # (B, 128): 8 channels on a 4 × 4 grid of 16 m cells
         f = self.fuse(torch.cat([f1, self.up(f2)], dim=1))
+        heat = self.heat(f)
         cv = (ego[:, 0] * 10.0)[:, None, None] * self.times[None, None, :]
         base = torch.stack([cv, torch.zeros_like(cv)], dim=-1).expand(-1, 3, -1, -1)
-        plan = base + (self.ego_plan(ego) + self.plan(torch.cat([emb, ego], dim=1))).view(-1, 3, 6, 2)
-        return {"feat": f, "heat": self.heat(f), "plan": plan, "embedding": emb}
+        plan_in = [emb, ego]
+        if self.n_plan_agents:
+            plan_in.append(self.encode_agents(f, heat, ego))
+        plan = base + (self.ego_plan(ego) + self.plan(torch.cat(plan_in, dim=1))).view(-1, 3, 6, 2)
+        return {"feat": f, "heat": heat, "plan": plan, "embedding": emb}
+
+    def encode_agents(self, f: torch.Tensor, heat: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
+        """The plan head's view of the frame's own detections: the ``n_plan_agents`` top heatmap
+        peaks scoring >= ``agent_score`` (centre /30 m, class, score, velocity /10 m/s, all detached),
+        each encoded with the ego state, max-pooled -> (B, 64); zero for a frame with none."""
+        G = f.shape[-1]
+        score, cls, cell = heat_peaks(heat.detach(), self.n_plan_agents)
+        ah = self.agent_heads(gather_cells(f, cell))
+        xy, _ = agent_geometry(ah, cell, G, self.cell_m, self.half_range)
+        vel = ah["vel"] if self.velocity else (ah["motion"][:, :, :, 0] * torch.softmax(ah["mode"], -1)[..., None]).sum(2) / 0.5
+        tok = torch.cat([xy / 30.0, torch.nn.functional.one_hot(cls, N_CLASSES).float(), score[..., None],
+                         vel / 10.0, ego[:, None].expand(-1, score.shape[1], -1)], -1).detach()
+        h = self.agent_enc(tok)
+        keep = score >= self.agent_score
+        h = h.masked_fill(~keep[..., None], -1e4).max(1).values
+        return torch.where(keep.any(1, keepdim=True), h, torch.zeros_like(h))
 
     def plan_parameters(self) -> list[nn.Parameter]:
         """The planning heads' parameters (trained with a larger learning rate)."""
-        return [*self.plan.parameters(), *self.ego_plan.parameters()]
+        enc = [*self.agent_enc.parameters()] if self.n_plan_agents else []
+        return [*self.plan.parameters(), *self.ego_plan.parameters(), *enc]
 
     def agent_heads(self, feat: torch.Tensor) -> dict[str, torch.Tensor]:
-        """feat (..., c) -> box (..., 6), motion (..., K, 6, 2) m, mode (..., K) logits."""
+        """feat (..., c) -> box (..., 6), motion (..., K, 6, 2) m, mode (..., K) logits[, vel (..., 2) m/s]."""
         o = self.agent(feat)
         K = self.modes
         lead = o.shape[:-1]
-        return {"box": o[..., :N_BOX], "motion": o[..., N_BOX:N_BOX + 12 * K].reshape(*lead, K, 6, 2) * self.motion_scale,
-                "mode": o[..., N_BOX + 12 * K:]}
+        h = {"box": o[..., :N_BOX], "motion": o[..., N_BOX:N_BOX + 12 * K].reshape(*lead, K, 6, 2) * self.motion_scale,
+             "mode": o[..., N_BOX + 12 * K:N_BOX + 13 * K]}
+        if self.velocity:
+            h["vel"] = o[..., N_BOX + 13 * K:] * self.motion_scale
+        return h
 
 
 def _mlp(cin: int, hidden: int, cout: int) -> nn.Sequential:

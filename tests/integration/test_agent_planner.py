@@ -1,4 +1,4 @@
-"""agent-bev end to end: a case only the agents explain (a stopped car ahead), and the CLI's
+"""agent-bev and motion-bev end to end: a case only the agents explain (a stopped car ahead), and the CLI's
 --device on a machine without CUDA."""
 
 import subprocess
@@ -23,7 +23,8 @@ def stop_pool(tmp_path_factory):
     return load_nuscenes(root, "v1.0-test"), kinds
 
 
-def test_agent_bev_stops_for_a_stopped_car_the_ego_mlp_cannot(stop_pool):
+@pytest.mark.parametrize("planner", ["agent-bev", "motion-bev"])
+def test_agent_aware_planners_stop_for_a_stopped_car_the_ego_mlp_cannot(stop_pool, planner):
     pool, kinds = stop_pool
     fr = pool.frames
     amb = np.flatnonzero(fr["frame_idx"].to_numpy() < AMBIGUOUS)       # same ego state in both kinds
@@ -34,15 +35,15 @@ def test_agent_bev_stops_for_a_stopped_car_the_ego_mlp_cannot(stop_pool):
     gt = pool.ego_fut[amb, 5, 0]                                          # x at +3 s
     cmd = pool.command_index[amb]
     errs = {}
-    for name, kw in (("ego-mlp", {}), ("agent-bev", dict(epochs=30, frame_stride=1, batch_size=32, min_steps=0))):
+    for name, kw in (("ego-mlp", {}), (planner, dict(epochs=30, frame_stride=1, batch_size=32, min_steps=0))):
         o = get_planner(name, **kw).fit(pool, train, Oracle(pool), seed=0).predict(pool, pool.clip_ids)
         x3 = o.ego_plan[amb, cmd, 5, 0]
         errs[name] = float(np.abs(x3 - gt)[val].mean())
-        if name == "agent-bev":
+        if name == planner:
             # on the held-out scenes: short of the car where it stands, at speed where the lane is clear
             assert (x3[val & stop] < gt[val & stop] + 2.5).all(), (x3[val & stop], gt[val & stop])
             assert (x3[val & ~stop] > 22.0).all(), x3[val & ~stop]
-    assert errs["ego-mlp"] > 3.0 and errs["agent-bev"] < errs["ego-mlp"] / 4, errs
+    assert errs["ego-mlp"] > 3.0 and errs[planner] < errs["ego-mlp"] / 4, errs
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")

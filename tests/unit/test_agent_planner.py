@@ -83,7 +83,7 @@ def test_collision_loss_hinges_on_the_margin():
 
 
 @no_cuda
-@pytest.mark.parametrize("name", ["lidar-bev", "agent-bev", "ego-mlp", "constant-velocity"])
+@pytest.mark.parametrize("name", ["lidar-bev", "agent-bev", "motion-bev", "ego-mlp", "constant-velocity"])
 def test_cuda_without_cuda_is_a_one_line_error(name):
     with pytest.raises(DeviceError, match="CUDA is not available") as e:
         get_planner(name, device="cuda")

@@ -13,7 +13,7 @@ from tests.builder import clip_of as _clip
 
 
 def test_registry_names():
-    for name in ("lidar-bev", "lidar-bev-free", "agent-bev", "constant-velocity", "ego-mlp"):
+    for name in ("lidar-bev", "lidar-bev-free", "agent-bev", "motion-bev", "constant-velocity", "ego-mlp"):
         p = get_planner(name)
         assert isinstance(p, Planner) and p.name == name
     assert get_planner("lidar-bev-free").config.plan_unlabeled and not get_planner("lidar-bev").config.plan_unlabeled
