@@ -28,6 +28,7 @@ from curation.planner import checked_config, load_weights
 from curation.pool import Pool
 from model.bev import BEVConfig, load_bev
 from model.common import (
+    CheckpointError,
     check_device,
     ego_state,
     load_checkpoint,
@@ -204,7 +205,8 @@ class FittedLidarBEV:
         self.history = history or []
 
     def save(self, path: str) -> None:
-        save_checkpoint(path, self.name, {**saved_config(self.config), "history": self.history}, self.net.state_dict())
+        save_checkpoint(path, self.name, {**saved_config(self.config), "train_history": self.history},
+                        self.net.state_dict())
 
     def forward_rows(self, pool: Pool, clip_ids, progress: bool = False, clips_per_chunk: int = 64):
         """Raw network outputs for every key frame of the clips, in batches of 128 frames (a
@@ -379,7 +381,13 @@ class LidarBEVPlanner:
 
     def load(self, path: str):
         _, config, state = load_checkpoint(path, self.name)
-        history = config.pop("history", []) if isinstance(config, dict) else []
+        history = []
+        if isinstance(config, dict):
+            history = config.pop("train_history", [])
+            if isinstance(config.get("history"), list):     # before 2026-12-21 the training history took
+                history = config.pop("history")             # the BEV's key; such a checkpoint had the default 2
+            if not (isinstance(history, list) and all(isinstance(h, dict) for h in history)):
+                raise CheckpointError(f"{path}: config field 'train_history' is not a list of epoch records")
         cfg = self.config_cls(**{**checked_config(path, config, self.config_cls), "device": self.config.device})
         net = self.make_net(cfg)
         load_weights(path, net, state)

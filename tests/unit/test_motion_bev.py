@@ -9,6 +9,7 @@ import torch
 
 from curation.oracle import Oracle
 from curation.planner import get_planner
+from model.common import CheckpointError
 from model.lidar_bev import LidarBEVPlanner, losses
 from model.motion_bev import MotionBEVPlanner
 from model.net import BEVNet, N_BOX, bev_input, gather_cells
@@ -128,3 +129,28 @@ def test_a_lidar_bev_checkpoint_without_the_new_fields_loads_as_before(pool, tmp
     clips = [_clip(pool, "scene-0003")]
     np.testing.assert_array_equal(LidarBEVPlanner().load(path).predict(pool, clips).ego_plan,
                                   f.predict(pool, clips).ego_plan)
+
+
+def test_a_checkpoint_keeps_the_bev_history_apart_from_the_training_history(pool, tmp_path):
+    """The BEV's ``history`` (previous sweeps) and the per-epoch training records are two keys: a
+    planner trained on one previous sweep predicts from one previous sweep after loading."""
+    clips = [_clip(pool, "scene-0003")]
+    f = LidarBEVPlanner(epochs=2, width=8, history=1).fit(pool, [_clip(pool, "scene-0001")], Oracle(pool), seed=0)
+    path = str(tmp_path / "h1.pt")
+    f.save(path)
+    g = LidarBEVPlanner().load(path)
+    assert g.config.history == 1 and [h["epoch"] for h in g.history] == [0, 1]
+    np.testing.assert_array_equal(g.predict(pool, clips).ego_plan, f.predict(pool, clips).ego_plan)
+    raw = torch.load(path, weights_only=True)
+    cfg = json.loads(raw["config"])
+    cfg["history"] = cfg.pop("train_history")              # how a checkpoint before 2026-12-21 was written
+    raw["config"] = json.dumps(cfg)
+    torch.save(raw, path)
+    old = LidarBEVPlanner().load(path)
+    assert old.config.history == 2 and len(old.history) == 2
+    cfg["history"], cfg["train_history"] = 1, "not a list"
+    raw["config"] = json.dumps(cfg)
+    torch.save(raw, path)
+    with pytest.raises(CheckpointError, match="field 'train_history'") as e:
+        LidarBEVPlanner().load(path)
+    assert "\n" not in str(e.value)
