@@ -1,0 +1,58 @@
+"""bench/inference.py and bench/velocity.py run end to end on a saved motion-bev checkpoint."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from curation.oracle import Oracle
+from curation.planner import get_planner
+
+
+def _script(name):
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[2] / "bench" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def checkpoint(pool, dataset, tmp_path_factory):
+    train = list(pool.split("train").clip_ids)[:2]
+    path = str(tmp_path_factory.mktemp("ckpt") / "m.pt")
+    get_planner("motion-bev", epochs=1, width=8).fit(pool, train, Oracle(pool), seed=0).save(path)
+    return path
+
+
+def test_inference_prints_and_writes_each_warm_run(checkpoint, dataset, tmp_path, capsys):
+    root, version, _ = dataset
+    out = tmp_path / "inf.json"
+    assert _script("inference").main(["--checkpoints", checkpoint, "--splits", "val", "--repeats", "2",
+                                      "--dataroot", root, "--version", version, "--out", str(out)]) == 0
+    (row,) = json.loads(out.read_text())["rows"]
+    n_val = get_planner("motion-bev").load(checkpoint).predict(*_val(root, version)).n_frames
+    assert row["planner"] == "motion-bev" and row["split"] == "val" and row["frames"] == n_val > 0
+    assert len(row["fps"]) == 2 and min(row["fps"]) <= row["median_fps"] <= max(row["fps"])
+    assert "median" in capsys.readouterr().out
+
+
+def test_inference_rejects_no_repeats(checkpoint):
+    with pytest.raises(SystemExit):
+        _script("inference").main(["--checkpoints", checkpoint, "--repeats", "0"])
+
+
+def test_velocity_reports_the_head_beside_the_still_baseline(checkpoint, dataset, tmp_path):
+    root, version, _ = dataset
+    out = tmp_path / "vel.json"
+    _script("velocity").main(["--checkpoint", checkpoint, "--split", "val", "--score", "0.0", "--match", "100",
+                              "--dataroot", root, "--version", version, "--out", str(out)])
+    res = json.loads(out.read_text())
+    assert res["agents"] > 0 and {"still", "mode", "head"} <= set(res)
+    assert res["config"]["planner"] == "motion-bev"
+
+
+def _val(root, version):
+    from curation.pool import load_nuscenes
+    sp = load_nuscenes(root, version).split("val")
+    return sp, sp.clip_ids
