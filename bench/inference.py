@@ -45,13 +45,13 @@ def main(argv=None) -> int:
     if args.repeats < 1:
         ap.error(f"--repeats must be at least 1, got {args.repeats}")
     from curation.api import open_pool
-    from curation.planner import get_planner
+    from curation.engine import ModelRef
     from curation.pool.writer import atomic_write_json
-    from model.common import load_checkpoint, set_threads
+    from model.common import set_threads
     threads = set_threads()
     pool = open_pool(args.dataroot, args.version)
     paths = [p for p in args.checkpoints.split(",") if p.strip()]
-    fitted = {p: get_planner(load_checkpoint(p)[0]).load(p) for p in paths}
+    fitted = {p: ModelRef(p).load() for p in paths}
     rows = []
     for sp_name in [s for s in args.splits.split(",") if s.strip()]:
         sp = pool.split(sp_name)

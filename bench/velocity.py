@@ -27,12 +27,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-
-def planner_of(path: str):
-    from curation.planner import get_planner
-    from model.common import load_checkpoint
-    name, _, _ = load_checkpoint(path)
-    return get_planner(name).load(path)
+from curation.metrics_perception import STEP_S  # noqa: E402  (the key-frame interval, s)
 
 
 def head_velocities(fitted, split) -> np.ndarray | None:
@@ -54,7 +49,7 @@ def head_velocities(fitted, split) -> np.ndarray | None:
 def velocity_errors(outputs, labels, lrows, head=None, score: float = 0.3, match: float = 2.0,
                     max_range: float = 30.0) -> dict[str, np.ndarray]:
     """Per matched agent: {"speed": ‖v‖, "still", "mode", "mean-mode"[, "head"]: ‖v̂ − v‖} (m/s)."""
-    cols = {k: [] for k in ("speed", "still", "mode", "mean-mode") + (("head",) if head is not None else ())}
+    cols = {k: [] for k in ("speed", "mode", "mean-mode") + (("head",) if head is not None else ())}
     for i, lr in enumerate(lrows):
         s, e = labels.offsets[lr], labels.offsets[lr + 1]
         ds, de = outputs.agent_offsets[i], outputs.agent_offsets[i + 1]
@@ -62,7 +57,7 @@ def velocity_errors(outputs, labels, lrows, head=None, score: float = 0.3, match
         if e == s or not len(det):
             continue
         gxy = labels.xy[s:e]
-        gv = (labels.fut[s:e, 0] - gxy) / 0.5
+        gv = (labels.fut[s:e, 0] - gxy) / STEP_S
         ok = (labels.fut_mask[s:e, 0] > 0) & (np.hypot(gxy[:, 0], gxy[:, 1]) < max_range)
         dxy = outputs.agent_xy[det]
         for j in np.flatnonzero(ok):
@@ -72,14 +67,14 @@ def velocity_errors(outputs, labels, lrows, head=None, score: float = 0.3, match
                 continue
             a = det[k]
             p = outputs.agent_mode_prob[a]
-            step = (outputs.agent_traj[a, :, 0] - outputs.agent_xy[a]) / 0.5               # (K, 2) m/s
+            step = (outputs.agent_traj[a, :, 0] - outputs.agent_xy[a]) / STEP_S            # (K, 2) m/s
             cols["speed"].append(np.hypot(*gv[j]))
-            cols["still"].append(np.hypot(*gv[j]))
             cols["mode"].append(np.hypot(*(step[p.argmax()] - gv[j])))
             cols["mean-mode"].append(np.hypot(*((p[:, None] * step).sum(0) - gv[j])))
             if head is not None:
                 cols["head"].append(np.hypot(*(head[a] - gv[j])))
-    return {k: np.asarray(v, np.float64) for k, v in cols.items()}
+    err = {k: np.asarray(v, np.float64) for k, v in cols.items()}
+    return {"speed": err["speed"], "still": err["speed"], **err}      # v̂ = 0 errs by the whole speed
 
 
 def summary(err: dict[str, np.ndarray]) -> dict:
@@ -102,13 +97,14 @@ def main(argv=None) -> int:
     ap.add_argument("--out")
     args = ap.parse_args(argv)
     from curation.api import open_pool
+    from curation.engine import ModelRef
     from curation.oracle import Oracle
     from curation.pool.writer import atomic_write_json
     from model.common import set_threads
     set_threads()
     pool = open_pool(args.dataroot, args.version)
     sp = pool.split(args.split)
-    fitted = planner_of(args.checkpoint)
+    fitted = ModelRef(args.checkpoint).load()
     outputs = fitted.predict(sp, sp.clip_ids)
     labels = Oracle(pool).reveal(list(sp.clip_ids))
     lrows = labels.rows_for_tokens(sp.frames["sample_token"].to_numpy(dtype=str)[sp.frame_rows(list(sp.clip_ids))])

@@ -28,6 +28,7 @@ from curation.planner import checked_config, load_weights
 from curation.pool import Pool
 from model.bev import BEVConfig, load_bev
 from model.common import (
+    STEP_S,
     CheckpointError,
     check_device,
     ego_state,
@@ -182,7 +183,7 @@ def losses(out: dict, batch: dict, modes: int, agent_heads, labels: bool = True,
     ls = {"heat": focal, "box": l_box, "motion": l_mot, "mode": l_cls, "plan": l_plan}
     if "vel" in heads:                    # the next key frame's displacement / 0.5 s, where it is known
         vm = valid * batch["mmask"][:, :, 0]
-        ls["vel"] = ((heads["vel"] - batch["mot"][:, :, 0] / 0.5).abs().sum(-1) * vm).sum() / vm.sum().clamp(min=1)
+        ls["vel"] = ((heads["vel"] - batch["mot"][:, :, 0] / STEP_S).abs().sum(-1) * vm).sum() / vm.sum().clamp(min=1)
         total = total + vel_weight * ls["vel"]
     return {"total": total, **ls}
 

@@ -9,7 +9,7 @@ import math
 import torch
 from torch import nn
 
-from model.common import TIMES
+from model.common import STEP_S, TIMES
 
 N_CLASSES = 3
 N_BOX = 6      # centre offset (2, cells), log length/width (2), sin/cos yaw (2)
@@ -116,7 +116,7 @@ class BEVNet(nn.Module):
         score, cls, cell = heat_peaks(heat.detach(), self.n_plan_agents)
         ah = self.agent_heads(gather_cells(f, cell))
         xy, _ = agent_geometry(ah, cell, G, self.cell_m, self.half_range)
-        vel = ah["vel"] if self.velocity else (ah["motion"][:, :, :, 0] * torch.softmax(ah["mode"], -1)[..., None]).sum(2) / 0.5
+        vel = ah["vel"] if self.velocity else (ah["motion"][:, :, :, 0] * torch.softmax(ah["mode"], -1)[..., None]).sum(2) / STEP_S
         tok = torch.cat([xy / 30.0, torch.nn.functional.one_hot(cls, N_CLASSES).float(), score[..., None],
                          vel / 10.0, ego[:, None].expand(-1, score.shape[1], -1)], -1).detach()
         h = self.agent_enc(tok)

@@ -18,20 +18,21 @@ def _script(name):
 
 
 @pytest.fixture(scope="module")
-def checkpoint(pool, dataset, tmp_path_factory):
+def checkpoint(pool, tmp_path_factory):
     train = list(pool.split("train").clip_ids)[:2]
     path = str(tmp_path_factory.mktemp("ckpt") / "m.pt")
     get_planner("motion-bev", epochs=1, width=8).fit(pool, train, Oracle(pool), seed=0).save(path)
     return path
 
 
-def test_inference_prints_and_writes_each_warm_run(checkpoint, dataset, tmp_path, capsys):
+def test_inference_prints_and_writes_each_warm_run(checkpoint, pool, dataset, tmp_path, capsys):
     root, version, _ = dataset
     out = tmp_path / "inf.json"
     assert _script("inference").main(["--checkpoints", checkpoint, "--splits", "val", "--repeats", "2",
                                       "--dataroot", root, "--version", version, "--out", str(out)]) == 0
     (row,) = json.loads(out.read_text())["rows"]
-    n_val = get_planner("motion-bev").load(checkpoint).predict(*_val(root, version)).n_frames
+    val = pool.split("val")
+    n_val = get_planner("motion-bev").load(checkpoint).predict(val, val.clip_ids).n_frames
     assert row["planner"] == "motion-bev" and row["split"] == "val" and row["frames"] == n_val > 0
     assert len(row["fps"]) == 2 and min(row["fps"]) <= row["median_fps"] <= max(row["fps"])
     assert "median" in capsys.readouterr().out
@@ -50,9 +51,3 @@ def test_velocity_reports_the_head_beside_the_still_baseline(checkpoint, dataset
     res = json.loads(out.read_text())
     assert res["agents"] > 0 and {"still", "mode", "head"} <= set(res)
     assert res["config"]["planner"] == "motion-bev"
-
-
-def _val(root, version):
-    from curation.pool import load_nuscenes
-    sp = load_nuscenes(root, version).split("val")
-    return sp, sp.clip_ids
