@@ -11,7 +11,8 @@ error ‖v̂ − v‖ (m/s, current ego frame; v = next key frame's displacement
 - ``still``: v̂ = 0, the baseline that knows nothing;
 - ``mode``: the first step of the most likely motion mode / 0.5 s (what lidar-bev's outputs carry);
 - ``mean-mode``: the probability-weighted mean of the modes' first steps / 0.5 s;
-- ``head``: the velocity head, for a planner trained with ``velocity`` (motion-bev).
+- ``head``: the velocity head, for a planner trained with ``velocity`` (motion-bev): the outputs'
+  ``agent_velocity``.
 
 Each as mean, median and 90th percentile over all matched agents, and the mean over the moving
 ones (‖v‖ > 1 m/s). ``--out`` writes the same as JSON, atomically.
@@ -28,22 +29,6 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from curation.metrics_perception import STEP_S  # noqa: E402  (the key-frame interval, s)
-
-
-def head_velocities(fitted, split) -> np.ndarray | None:
-    """(A, 2) m/s from the velocity head, in the order of ``fitted.predict``'s agents; None without one."""
-    import torch
-
-    from model.net import gather_cells, heat_peaks
-    if not getattr(fitted.net, "velocity", False):
-        return None
-    out = []
-    with torch.no_grad():
-        for _, o in fitted.forward_rows(split, split.clip_ids):
-            score, _, cell = heat_peaks(o["heat"], fitted.config.top_k)     # decode()'s peaks and order
-            keep = score >= fitted.config.score_min
-            out.append(fitted.net.agent_heads(gather_cells(o["feat"], cell))["vel"][keep].cpu().numpy())
-    return np.concatenate(out) if out else np.zeros((0, 2), np.float32)
 
 
 def velocity_errors(outputs, labels, lrows, head=None, score: float = 0.3, match: float = 2.0,
@@ -108,7 +93,7 @@ def main(argv=None) -> int:
     outputs = fitted.predict(sp, sp.clip_ids)
     labels = Oracle(pool).reveal(list(sp.clip_ids))
     lrows = labels.rows_for_tokens(sp.frames["sample_token"].to_numpy(dtype=str)[sp.frame_rows(list(sp.clip_ids))])
-    res = summary(velocity_errors(outputs, labels, lrows, head_velocities(fitted, sp), args.score, args.match,
+    res = summary(velocity_errors(outputs, labels, lrows, outputs.agent_velocity, args.score, args.match,
                                   args.range))
     res["config"] = {**vars(args), "planner": fitted.name}
     print(f"{args.checkpoint} ({fitted.name}) on {args.split}: {res['agents']} matched agents, {res['moving']} moving")

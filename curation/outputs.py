@@ -18,6 +18,7 @@ from curation.errors import OutputsError
 from curation.io import atomic_file
 
 SCHEMA = "activead.outputs/v1"
+OPTIONAL = ("embedding", "agent_velocity")  # keys a file may leave out
 AGENT_CLASSES = ("vehicle", "pedestrian", "cyclist")
 PROB_TOL = 1e-3
 MAX_OUTPUTS_BYTES = 8 << 30   # default cap on an outputs file's loaded arrays (bytes)
@@ -29,7 +30,8 @@ class PlannerOutputs:
     """sample_token (F,) str; ego_plan (F, 3, 6, 2) float32 in command order [right, left, straight];
     agent_offsets (F+1,) int64; agent_xy (A, 2); agent_score (A,) in [0, 1]; agent_class (A,) int8
     (0 vehicle, 1 pedestrian, 2 cyclist); agent_traj (A, K, 6, 2); agent_mode_prob (A, K) rows
-    summing to 1; embedding (F, D) optional."""
+    summing to 1; embedding (F, D) optional; agent_velocity (A, 2) m/s in the frame's ego coordinates,
+    optional (a planner with a velocity head: motion-bev), read by the perception metrics' AVE."""
 
     sample_token: np.ndarray
     ego_plan: np.ndarray
@@ -40,6 +42,7 @@ class PlannerOutputs:
     agent_traj: np.ndarray
     agent_mode_prob: np.ndarray
     embedding: np.ndarray | None = None
+    agent_velocity: np.ndarray | None = None
 
     def __post_init__(self):
         conv = {
@@ -54,8 +57,9 @@ class PlannerOutputs:
         }
         for k, f in conv.items():
             object.__setattr__(self, k, f(getattr(self, k)))
-        if self.embedding is not None:
-            object.__setattr__(self, "embedding", np.asarray(self.embedding, dtype=np.float32))
+        for k in OPTIONAL:
+            if getattr(self, k) is not None:
+                object.__setattr__(self, k, np.asarray(getattr(self, k), dtype=np.float32))
         validate(self)
 
     @property
@@ -84,7 +88,8 @@ class PlannerOutputs:
             agent_xy=self.agent_xy[agent_rows], agent_score=self.agent_score[agent_rows],
             agent_class=self.agent_class[agent_rows], agent_traj=self.agent_traj[agent_rows],
             agent_mode_prob=self.agent_mode_prob[agent_rows],
-            embedding=None if self.embedding is None else self.embedding[rows])
+            embedding=None if self.embedding is None else self.embedding[rows],
+            agent_velocity=None if self.agent_velocity is None else self.agent_velocity[agent_rows])
 
     @staticmethod
     def concat(parts: list[PlannerOutputs]) -> PlannerOutputs:
@@ -95,9 +100,8 @@ class PlannerOutputs:
         for p in parts[1:]:
             offs.append(p.agent_offsets[1:] + base)
             base += p.agent_offsets[-1]
-        emb = None
-        if all(p.embedding is not None for p in parts):
-            emb = np.concatenate([p.embedding for p in parts])
+        opt = {k: np.concatenate([getattr(p, k) for p in parts])  # kept only where every part has it
+               if all(getattr(p, k) is not None for p in parts) else None for k in OPTIONAL}
         return PlannerOutputs(
             sample_token=np.concatenate([p.sample_token for p in parts]),
             ego_plan=np.concatenate([p.ego_plan for p in parts]), agent_offsets=np.concatenate(offs),
@@ -105,7 +109,7 @@ class PlannerOutputs:
             agent_score=np.concatenate([p.agent_score for p in parts]),
             agent_class=np.concatenate([p.agent_class for p in parts]),
             agent_traj=np.concatenate([p.agent_traj for p in parts]),
-            agent_mode_prob=np.concatenate([p.agent_mode_prob for p in parts]), embedding=emb)
+            agent_mode_prob=np.concatenate([p.agent_mode_prob for p in parts]), **opt)
 
 
 def _first_bad(mask: np.ndarray) -> int:
@@ -145,7 +149,9 @@ def validate(o: PlannerOutputs, where: str = "PlannerOutputs") -> None:
         err("agent_mode_prob", f"shape {o.agent_mode_prob.shape}, expected ({A}, {K})")
     if o.embedding is not None and (o.embedding.ndim != 2 or o.embedding.shape[0] != F):
         err("embedding", f"shape {o.embedding.shape}, expected ({F}, D)")
-    for key in ("ego_plan", "agent_xy", "agent_score", "agent_traj", "agent_mode_prob", "embedding"):
+    if o.agent_velocity is not None and o.agent_velocity.shape != (A, 2):
+        err("agent_velocity", f"shape {o.agent_velocity.shape}, expected ({A}, 2) from agent_offsets[-1]")
+    for key in ("ego_plan", "agent_xy", "agent_score", "agent_traj", "agent_mode_prob") + OPTIONAL:
         a = getattr(o, key)
         if a is not None and a.size and not np.isfinite(a).all():
             err(key, f"non-finite value at index {_first_bad(~np.isfinite(a))}")
@@ -268,11 +274,14 @@ def _read_members(path: str, z) -> dict:
     schema = z["schema"]
     if schema.dtype.kind not in "US" or schema.size != 1 or str(schema.reshape(())) != SCHEMA:
         raise OutputsError(f"{path}: key 'schema' is '{str(schema)[:60]}', expected '{SCHEMA}'")
-    required = [f.name for f in fields(PlannerOutputs) if f.name != "embedding"]
+    required = [f.name for f in fields(PlannerOutputs) if f.name not in OPTIONAL]
     for k in required:
         if k not in keys:
             raise OutputsError(f"{path}: key '{k}' is missing")
     kw = {k: z[k] for k in required}
-    if "embedding" in keys:
-        kw["embedding"] = z["embedding"]
+    for k in OPTIONAL:
+        if k in keys:
+            if z[k].dtype.kind not in "biuf":  # a str or complex member would not convert to float32
+                raise OutputsError(f"{path}: key '{k}' has dtype {z[k].dtype}, expected a real number dtype")
+            kw[k] = z[k]
     return kw

@@ -245,17 +245,20 @@ class FittedLidarBEV:
         if not plans:
             plans, embs = [np.zeros((0, 3, 6, 2))], [np.zeros((0, 128))]
             parts = [(np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros((0, cfg.modes, 6, 2)),
-                      np.zeros((0, cfg.modes)))]
+                      np.zeros((0, cfg.modes)), np.zeros((0, 2)) if cfg.velocity else None)]
         counts = np.concatenate([p[0] for p in parts])
         agents = dict(agent_offsets=np.concatenate([[0], np.cumsum(counts)]),
                       agent_xy=np.concatenate([p[1] for p in parts]), agent_score=np.concatenate([p[2] for p in parts]),
                       agent_class=np.concatenate([p[3] for p in parts]), agent_traj=np.concatenate([p[4] for p in parts]),
                       agent_mode_prob=np.concatenate([p[5] for p in parts]))
+        if cfg.velocity:  # the velocity head's m/s, for the perception metrics' AVE
+            agents["agent_velocity"] = np.concatenate([p[6] for p in parts])
         return outputs_for_rows(pool, rows, np.concatenate(plans), np.concatenate(embs), **agents)
 
 
 def decode(out: dict, cfg: LidarBEVConfig, G: int, cell_m: float, agent_heads):
-    """Peaks of the heatmaps (3×3 max) -> per-frame counts and agent arrays (frame-major)."""
+    """Peaks of the heatmaps (3×3 max) -> per-frame counts and agent arrays (frame-major): counts, xy,
+    score, class, traj, mode prob and, with a velocity head, velocity (A, 2) m/s (else None)."""
     score, cls, cell = heat_peaks(out["heat"], cfg.top_k)
     keep = score >= cfg.score_min
     heads = agent_heads(gather_cells(out["feat"], cell))
@@ -263,7 +266,8 @@ def decode(out: dict, cfg: LidarBEVConfig, G: int, cell_m: float, agent_heads):
     prob = torch.softmax(heads["mode"], dim=-1)
     counts = keep.sum(1).cpu().numpy().astype(np.int64)
     m = keep.cpu().numpy()
-    return (counts, *(t.cpu().numpy()[m] for t in (xy, score, cls, traj, prob)))
+    vel = heads["vel"].cpu().numpy()[m] if "vel" in heads else None
+    return (counts, *(t.cpu().numpy()[m] for t in (xy, score, cls, traj, prob)), vel)
 
 
 def train_net(net: BEVNet, cfg: LidarBEVConfig, bev: torch.Tensor, tg: dict[str, torch.Tensor],

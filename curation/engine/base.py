@@ -154,7 +154,8 @@ def _split_bytes(a: np.ndarray, offsets: np.ndarray) -> list[bytes]:
 
 
 def outputs_to_table(o: PlannerOutputs) -> pd.DataFrame:
-    """One row per frame: sample_token, n_agents, n_modes, emb_dim and one bytes column per field."""
+    """One row per frame: sample_token, n_agents, n_modes, emb_dim, has_velocity and one bytes column
+    per field (agent_velocity's empty where the outputs have none)."""
     F = o.n_frames
     frame_off = np.arange(F + 1, dtype=np.int64)
     cols = {"sample_token": o.sample_token.astype(object),
@@ -165,6 +166,8 @@ def outputs_to_table(o: PlannerOutputs) -> pd.DataFrame:
     for name, _ in _FIELDS[1:]:
         cols[name] = _split_bytes(getattr(o, name), o.agent_offsets)
     cols["embedding"] = [b""] * F if o.embedding is None else _split_bytes(o.embedding, frame_off)
+    cols["has_velocity"] = np.full(F, o.agent_velocity is not None)
+    cols["agent_velocity"] = [b""] * F if o.agent_velocity is None else _split_bytes(o.agent_velocity, o.agent_offsets)
     return pd.DataFrame(cols)
 
 
@@ -188,7 +191,9 @@ def table_to_outputs(t: pd.DataFrame) -> PlannerOutputs:
         agent_class=_join(t["agent_class"], np.int8, (A,)),
         agent_traj=_join(t["agent_traj"], np.float32, (A, K, 6, 2)),
         agent_mode_prob=_join(t["agent_mode_prob"], np.float32, (A, K)),
-        embedding=None if emb_dim < 0 else _join(t["embedding"], np.float32, (F, emb_dim)))
+        embedding=None if emb_dim < 0 else _join(t["embedding"], np.float32, (F, emb_dim)),
+        agent_velocity=_join(t["agent_velocity"], np.float32, (A, 2))
+        if F and "has_velocity" in t and bool(t["has_velocity"].iloc[0]) else None)
 
 
 # --------------------------------------------------------------------------- the interface

@@ -46,7 +46,7 @@ def scenario(seed):
     lab = type(lab)(**{**{f: getattr(lab, f) for f in lab.__dataclass_fields__},
                        "size": rng.uniform(0.5, 5, (len(lab.cls), 2)), "yaw": rng.uniform(-3, 3, len(lab.cls))})
     base = outputs_of(list(lab.sample_token), out_frames)
-    kw = {f: getattr(base, f) for f in base.__dataclass_fields__ if f in WithBoxes.__dataclass_fields__}
+    kw = {f: getattr(base, f) for f in base.__dataclass_fields__ if f in WithBoxes.__dataclass_fields__ and f != "agent_velocity"}
     A = int(base.agent_offsets[-1])
     out = WithBoxes(**kw, agent_size=np.array(extra["size"]).reshape(A, 2), agent_yaw=np.array(extra["yaw"]),
                     agent_velocity=np.array(extra["vel"]).reshape(A, 2))

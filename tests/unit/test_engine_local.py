@@ -57,9 +57,13 @@ def pool_and_model(tmp_path_factory, dataset):
 
 
 @settings(max_examples=25, deadline=None)
-@given(st.integers(1, 40), st.integers(0, 10_000), st.integers(1, 7), st.booleans())
-def test_wire_format_round_trip_is_bit_exact(n, seed, k, with_emb):
+@given(st.integers(1, 40), st.integers(0, 10_000), st.integers(1, 7), st.booleans(), st.booleans())
+def test_wire_format_round_trip_is_bit_exact(n, seed, k, with_emb, with_vel):
+    import dataclasses
     o = random_outputs([f"tok{i}" for i in range(n)], seed, k, 3 if with_emb else None)
+    if with_vel:
+        vel = np.random.default_rng(seed).normal(0, 3, (int(o.agent_offsets[-1]), 2)).astype(np.float32)
+        o = dataclasses.replace(o, agent_velocity=vel)
     back = table_to_outputs(outputs_to_table(o))
     for f in ("sample_token", "ego_plan", "agent_offsets", "agent_xy", "agent_score", "agent_class",
               "agent_traj", "agent_mode_prob"):
@@ -68,6 +72,9 @@ def test_wire_format_round_trip_is_bit_exact(n, seed, k, with_emb):
     assert (back.embedding is None) == (o.embedding is None)
     if with_emb:
         np.testing.assert_array_equal(back.embedding, o.embedding)
+    assert (back.agent_velocity is None) == (o.agent_velocity is None)
+    if with_vel:
+        np.testing.assert_array_equal(back.agent_velocity, o.agent_velocity)
 
 
 def test_wire_format_of_no_frames():

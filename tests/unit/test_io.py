@@ -179,3 +179,35 @@ def test_outputs_bounds(tmp_path, monkeypatch):
     np.savez(p, **bad)
     with pytest.raises(OutputsError, match="not a plain numeric"):
         load_outputs(p)
+
+
+def test_outputs_agent_velocity_is_optional_checked_and_kept(tmp_path):
+    """agent_velocity (A, 2) m/s: absent as before; present, it survives save/load, take and concat;
+    a wrong shape, a NaN or a str member is one OutputsError naming the key."""
+    from curation.outputs import PlannerOutputs, save_outputs
+    v = _valid(2)
+    v.update(agent_offsets=np.array([0, 2, 3], np.int64), agent_xy=np.zeros((3, 2), np.float32),
+             agent_score=np.full(3, 0.5, np.float32), agent_class=np.zeros(3, np.int8),
+             agent_traj=np.zeros((3, 6, 6, 2), np.float32), agent_mode_prob=np.full((3, 6), 1 / 6, np.float32))
+    p = str(tmp_path / "o.npz")
+    np.savez(p, **v)
+    assert load_outputs(p).agent_velocity is None
+    vel = np.array([[1.0, 0.0], [2.0, -1.0], [0.5, 0.5]], np.float32)
+    o = PlannerOutputs(**{k: x for k, x in v.items() if k != "schema"}, agent_velocity=vel)
+    save_outputs(p, o)
+    back = load_outputs(p)
+    np.testing.assert_array_equal(back.agent_velocity, vel)
+    np.testing.assert_array_equal(back.take(np.array([1])).agent_velocity, vel[2:])
+    both = PlannerOutputs.concat([back.take(np.array([1])), back.take(np.array([0]))])
+    np.testing.assert_array_equal(both.agent_velocity, vel[[2, 0, 1]])
+    plain = PlannerOutputs(**{k: x for k, x in v.items() if k != "schema"})
+    assert PlannerOutputs.concat([plain, back]).agent_velocity is None  # kept only where every part has it
+    for bad, needle in ((vel[:2], r"key 'agent_velocity': shape \(2, 2\), expected \(3, 2\)"),
+                        (np.array([[1.0, np.nan], [0, 0], [0, 0]]), "key 'agent_velocity': non-finite value at index 0"),
+                        (np.array([["a", "b"]] * 3), "key 'agent_velocity' has dtype <U1")):
+        np.savez(p, **v, agent_velocity=bad)
+        with pytest.raises(OutputsError, match=needle):
+            load_outputs(p)
+    np.savez(p, **v, embedding=np.array([["x"]] * 2))  # a str embedding: refused, not a ValueError
+    with pytest.raises(OutputsError, match="key 'embedding' has dtype"):
+        load_outputs(p)

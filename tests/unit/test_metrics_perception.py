@@ -233,17 +233,17 @@ def test_perception_metrics_end_to_end():
 
 @dataclass(frozen=True)
 class WithBoxes(PlannerOutputs):
-    """Outputs that also carry sizes, headings and velocities (as a detector's would)."""
+    """Outputs that also carry sizes and headings (as a detector's would; velocities are a field of
+    PlannerOutputs itself)."""
 
     agent_size: np.ndarray | None = None
     agent_yaw: np.ndarray | None = None
-    agent_velocity: np.ndarray | None = None
 
 
 def test_tp_errors_where_the_outputs_carry_the_fields():
     lab = labels_of([[(0, 10.0, 0.0, line(10, 0, 2.0), 5)]])      # size 4 × 2, yaw 0, velocity (2, 0)
     base = outputs_of(["t0"], [[(0, 10.0, 0.0, 0.9, np.zeros((2, 6, 2)))]])
-    kw = {f: getattr(base, f) for f in PlannerOutputs.__dataclass_fields__}
+    kw = {f: getattr(base, f) for f in PlannerOutputs.__dataclass_fields__ if f != "agent_velocity"}
     out = WithBoxes(**kw, agent_size=np.array([[2.0, 2.0]]), agent_yaw=np.array([0.5]),
                     agent_velocity=np.array([[2.0, 1.0]]))
     tp = perception_metrics(out, lab)["detection"]["TP"]["vehicle"]

@@ -240,6 +240,27 @@ def test_import_vad_plan_round_trip():
     np.testing.assert_allclose(back, np.cumsum(steps, 2), atol=1e-5)      # outputs hold float32
 
 
+def test_import_vad_keeps_box_velocities_in_ego_axes():
+    """boxes_3d's vx, vy (m/s, LiDAR frame) come in rotated by lidar2ego (not shifted); 7-dim boxes or a
+    NaN velocity import none."""
+    from curation.vad import quat_matrix
+    box = np.array([[5.0, 1.0, 0.0, 2.0, 4.0, 1.5, 0.0, 3.0, -1.0]])
+
+    def one(boxes):
+        res = [{"pts_bbox": {"boxes_3d": boxes, "scores_3d": np.array([0.9]), "labels_3d": np.array([0]),
+                             "trajs_3d": np.zeros((1, 6, 12)), "ego_fut_preds": np.zeros((3, 6, 2))}}]
+        inf = [{"token": "t0", "timestamp": 0, "lidar2ego_translation": list(LIDAR_T),
+                "lidar2ego_rotation": list(LIDAR_Q)}]
+        return vad_to_outputs(res, inf)[0]
+    out = one(box)
+    want = (quat_matrix(np.asarray(LIDAR_Q, np.float64)) @ np.array([3.0, -1.0, 0.0]))[:2]
+    np.testing.assert_allclose(out.agent_velocity, want[None], atol=1e-6)
+    assert np.hypot(*out.agent_velocity[0]) == pytest.approx(np.hypot(3.0, -1.0), rel=1e-6)
+    assert abs(out.agent_velocity[0, 0] - 3.0) > 0.5  # the fixture's LiDAR is turned: the axes differ
+    assert one(box[:, :7]).agent_velocity is None
+    assert one(np.where(np.arange(9) == 7, np.nan, box)).agent_velocity is None
+
+
 # ----------------------------------------------------------------------------- against VAD's own recipe
 def _outputs(pool, plans):
     F = len(pool.frames)

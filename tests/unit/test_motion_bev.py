@@ -12,7 +12,7 @@ from curation.planner import get_planner
 from model.common import CheckpointError
 from model.lidar_bev import LidarBEVPlanner, losses
 from model.motion_bev import MotionBEVPlanner
-from model.net import BEVNet, N_BOX, bev_input, gather_cells
+from model.net import N_BOX, BEVNet, bev_input, gather_cells
 from tests.builder import clip_of as _clip
 
 
@@ -107,6 +107,10 @@ def test_motion_bev_contract_seed_and_checkpoint(pool, tmp_path):
     clips = [_clip(pool, "scene-0003")]
     out = a.predict(pool, clips)
     assert out.ego_plan.shape[1:] == (3, 6, 2) and np.isfinite(out.ego_plan).all()
+    # the velocity head's m/s travel in the outputs (the perception metrics' AVE reads them)
+    assert out.agent_velocity is not None and out.agent_velocity.shape == (int(out.agent_offsets[-1]), 2)
+    assert LidarBEVPlanner(epochs=1, width=8).fit(pool, train, Oracle(pool), seed=3).predict(pool, clips) \
+        .agent_velocity is None
     path = str(tmp_path / "m.pt")
     a.save(path)
     raw = torch.load(path, weights_only=True)
