@@ -281,7 +281,8 @@ def _read_members(path: str, z) -> dict:
     kw = {k: z[k] for k in required}
     for k in OPTIONAL:
         if k in keys:
-            if z[k].dtype.kind not in "biuf":  # a str or complex member would not convert to float32
-                raise OutputsError(f"{path}: key '{k}' has dtype {z[k].dtype}, expected a real number dtype")
-            kw[k] = z[k]
+            a = z[k]  # read once: each z[k] decompresses the member again
+            if a.dtype.kind not in "biuf":  # a str or complex member would not convert to float32
+                raise OutputsError(f"{path}: key '{k}' has dtype {a.dtype}, expected a real number dtype")
+            kw[k] = a
     return kw

@@ -192,8 +192,19 @@ def table_to_outputs(t: pd.DataFrame) -> PlannerOutputs:
         agent_traj=_join(t["agent_traj"], np.float32, (A, K, 6, 2)),
         agent_mode_prob=_join(t["agent_mode_prob"], np.float32, (A, K)),
         embedding=None if emb_dim < 0 else _join(t["embedding"], np.float32, (F, emb_dim)),
-        agent_velocity=_join(t["agent_velocity"], np.float32, (A, 2))
-        if F and "has_velocity" in t and bool(t["has_velocity"].iloc[0]) else None)
+        agent_velocity=_join(t["agent_velocity"], np.float32, (A, 2)) if _has_velocity(t) else None)
+
+
+def _has_velocity(t: pd.DataFrame) -> bool:
+    """Whether a wire table carries agent_velocity: all its frames or none (a table of older workers
+    has no such column)."""
+    if not len(t) or "has_velocity" not in t:
+        return False
+    flags = t["has_velocity"].to_numpy(bool)
+    if flags.any() != flags.all():
+        raise OutputsError(f"outputs table: agent_velocity on {int(flags.sum())} of {len(flags)} frames "
+                           f"(all or none)")
+    return bool(flags[0])
 
 
 # --------------------------------------------------------------------------- the interface

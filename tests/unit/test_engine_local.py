@@ -77,6 +77,16 @@ def test_wire_format_round_trip_is_bit_exact(n, seed, k, with_emb, with_vel):
         np.testing.assert_array_equal(back.agent_velocity, o.agent_velocity)
 
 
+def test_wire_format_with_velocity_on_some_frames_only_is_refused():
+    import dataclasses
+    o = random_outputs([f"tok{i}" for i in range(3)], 0)
+    o = dataclasses.replace(o, agent_velocity=np.zeros((int(o.agent_offsets[-1]), 2), np.float32))
+    t = outputs_to_table(o)
+    t.loc[1, "has_velocity"] = False
+    with pytest.raises(OutputsError, match="agent_velocity on 2 of 3 frames"):
+        table_to_outputs(t)
+
+
 def test_wire_format_of_no_frames():
     assert table_to_outputs(outputs_to_table(random_outputs([], 0))).n_frames == 0
 
