@@ -32,7 +32,7 @@ from curation.strategies import STRATEGIES
 
 TABLE2 = ("random", "coreset", "vaal", "activeft", "ego-diversity", "activead", "activead-plus")
 PLUS_ABLATIONS = ("plus-no-criteria", "plus-no-bins", "plus-ed-quotas", "plus-sc-au", "plus-typical",
-                  "plus-typical-score")
+                  "plus-typical-score", "plus-reducible", "plus-reducible-all")
 TABLE3 = ("ego-diversity", "ed+de", "ed+de+sc", "ra+de+sc+au", "activead", "activead-plus") + PLUS_ABLATIONS
 ABLATIONS = ("ed+de", "ed+de+sc", "ra+de+sc+au")
 COLUMNS = ["strategy", "budget", "seed", "eval_split", "evaluation", "metric", "value"]
@@ -85,6 +85,21 @@ def parse_fractions(text: str, what: str = "--budgets") -> tuple[float, ...]:
         raise ActiveADError(f"{what} must be comma-separated fractions in (0, 1], got '{text}'") from None
     if not vals or any(not (0 < v <= 1) for v in vals) or any(b <= a for a, b in zip(vals, vals[1:])):
         raise ActiveADError(f"{what} must be increasing fractions in (0, 1], got '{text}'")
+    return vals
+
+
+def parse_gammas(text: str) -> tuple[float, ...]:
+    """'0,0.5,1' -> (0.0, 0.5, 1.0): Table 4's γ values, distinct, finite and >= 0; 'none' -> ()."""
+    if str(text).strip().lower() == "none":
+        return ()
+    try:
+        vals = tuple(float(x) for x in str(text).split(",") if x.strip())
+    except ValueError:
+        raise ActiveADError(f"--gammas must be comma-separated numbers >= 0 (or 'none'), got '{text}'") from None
+    vals = tuple(v + 0.0 for v in vals)  # -0 is 0
+    bad = [v for v in vals if not np.isfinite(v) or v < 0]
+    if not vals or bad or len({_gamma_name(v) for v in vals}) != len(vals):  # distinct run names
+        raise ActiveADError(f"--gammas must be distinct finite numbers >= 0 (or 'none'), got '{text}'")
     return vals
 
 

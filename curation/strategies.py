@@ -228,7 +228,11 @@ def outputs_query(fn: Callable, name: str, source: str = "outputs", skip: tuple[
         kw = {k: v for k, v in kw.items() if k in accepts}
         if "seed" in accepts:
             kw["seed"] = seed
-        return fn(pool, _need(inputs, source, name), n, labeled=labeled, allow_fewer=inputs.allow_fewer, **kw)
+        sel = fn(pool, _need(inputs, source, name), n, labeled=labeled, allow_fewer=inputs.allow_fewer, **kw)
+        for fname, key in rename.items():  # also under the Params field's name, so verify re-runs with it
+            if key in sel.params:              # (the function's own key stays: older manifests hold it)
+                sel.params[fname] = sel.params[key]
+        return sel
 
     return query
 
@@ -367,6 +371,8 @@ class PlusParams(ActiveADParams):
     pick: str = param("score", "Inside a bin: the best score, the bin's centre clip, the most typical clip, "
                                "or the best score among the more typical half.",
                       choices=("score", "centre", "typical", "typical-score"))
+    de: str = param("total", "DE as it is, or its reducible part: minus the DE of an out-of-fold ego-status MLP "
+                             "fitted on the pool's recorded trajectories.", choices=("total", "reducible"))
 
 
 def _plus_query():
@@ -403,6 +409,12 @@ register(Strategy("plus-typical", variant(PlusParams, pick="typical"), _PLUS, _e
 register(Strategy("plus-typical-score", variant(PlusParams, pick="typical-score"), _PLUS, _ego_diversity_init,
                   needs=("outputs",),
                   help="Ablation of activead-plus: the best score among each bin's more typical half."))
+register(Strategy("plus-reducible", variant(PlusParams, de="reducible", use=("DE",)), _PLUS, _ego_diversity_init,
+                  needs=("outputs",),
+                  help="Variant of activead-plus: the reducible DE alone (minus an out-of-fold reference's DE)."))
+register(Strategy("plus-reducible-all", variant(PlusParams, de="reducible"), _PLUS, _ego_diversity_init,
+                  needs=("outputs",),
+                  help="Variant of activead-plus: the reducible DE with SC and AU."))
 
 
 #: ``activead curate``'s strategy when none is given, and why: chosen on val by

@@ -172,6 +172,7 @@ def bench(out: Annotated[str, typer.Option("--out", help="Benchmark folder (resu
           report_only: Annotated[bool, typer.Option("--report-only", help="Rebuild REPORT.md and the charts from the results so far; train nothing.")] = False,
           strategies: Annotated[str | None, typer.Option("--strategies", help="Comma-separated strategies (preset default if unset).")] = None,
           budgets_: Annotated[str | None, typer.Option("--budgets", help="Comma-separated budgets, fractions of the train split in (0, 1] (preset default if unset).")] = None,
+          gammas: Annotated[str | None, typer.Option("--gammas", help="Comma-separated γ of Table 4's sweep (Ego-Diversity at the first budget), or 'none' (preset default if unset: quick and full 0,0.5,0.8,1; paper none).")] = None,
           eval_split: Annotated[str | None, typer.Option("--eval-split", help="Comma-separated held-out splits to evaluate every round (default: val,test, those the pool has; the first is the loop's primary).")] = None,
           dataroot: DataRoot = None, version: Version = None, splits: Splits = None,
           engine: BenchEngine = "local", ray_address: RayAddress = None, device: Device = "auto",
@@ -195,6 +196,8 @@ def bench(out: Annotated[str, typer.Option("--out", help="Benchmark folder (resu
         pr = replace(pr, strategies=B.parse_strategies(strategies))
     if budgets_:
         pr = replace(pr, budgets=B.parse_fractions(budgets_))
+    if gammas is not None:
+        pr = replace(pr, gammas=B.parse_gammas(gammas))
     if budget_unit != "clips" or cost_csv or cost_constant or box_score is not None or cost_fill:
         pr = replace(pr, cost=loop_cost_fields(budget_unit, cost_csv, cost_constant, box_score, cost_fill))
     B.check_run_options(jobs, engine, ray_address)  # before the pool opens

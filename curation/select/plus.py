@@ -25,6 +25,13 @@ Two picks follow the low-budget finding of Hacohen et al. (ICML 2022, "Active le
 with few labels, typical samples teach more than uncertain ones. ``pick="typical"`` takes the bin's
 most typical clip (:func:`typicality` of the planner's clip embeddings, no criteria);
 ``pick="typical-score"`` takes the best score among the bin's more typical half.
+
+``de="reducible"`` replaces DE by its reducible part, after RHO-LOSS (Mindermann et al., ICML 2022,
+"Prioritized training on points that are learnable, worth learning, and not yet learnt"): a clip's DE
+under the round's planner minus its DE under a reference planner that had every other fold of the
+pool (:func:`reference_de`: the ego-status MLP, 5-fold out-of-fold, trained on the recorded ego
+trajectories that DE itself already reads). What the reference also gets wrong is error that more
+labels of this kind do not remove; what only the round's planner gets wrong is what a label can teach.
 """
 
 from __future__ import annotations
@@ -41,7 +48,11 @@ from curation.select.selection import Selection, candidate_mask, resolve_budget
 QUOTAS = ("deficit", "proportional")
 NORMALISE = ("leaf", "pool")
 PICKS = ("score", "centre", "typical", "typical-score")
+DE_KINDS = ("total", "reducible")
 TYPICALITY_K = 20  # neighbours of the typicality density (TypiClust's choice)
+REFERENCE_PLANNER = "ego-mlp"  # the reference of de="reducible": no LiDAR, no labels, seconds to fit
+REFERENCE_FOLDS = 5
+_REFERENCE_CACHE: dict = {}    # (pool fingerprint, clip ids, folds) -> (N,) reference DE of every clip
 
 
 # --------------------------------------------------------------------------- kernels
@@ -138,6 +149,74 @@ def bin_picks(speed: np.ndarray, score: np.ndarray, tiebreak: np.ndarray, q: int
     return out
 
 
+def fold_of(ids, folds: int) -> np.ndarray:
+    """(N,) int64 fold in [0, folds) of each clip id: a fixed permutation of the sorted ids (seed 0),
+    dealt round-robin, so a clip's fold does not depend on the order or the round it is asked in."""
+    ids = np.asarray([str(i) for i in ids], dtype=object)
+    order = np.argsort(ids.astype(str), kind="stable")
+    perm = np.random.default_rng(0).permutation(len(ids))
+    out = np.empty(len(ids), dtype=np.int64)
+    out[order[perm]] = np.arange(len(ids)) % int(folds)
+    return out
+
+
+def _fit_reference(pool, folds: int):
+    from curation.outputs import PlannerOutputs
+    from curation.planner import get_planner
+    from curation.select.criteria import aggregate_clips, frame_criteria
+    ids = np.asarray([str(c) for c in pool.clips.index], dtype=object)
+    fold = fold_of(ids, folds)
+    parts = []
+    for f in range(folds):
+        fitted = get_planner(REFERENCE_PLANNER, device="cpu").fit(pool, list(ids[fold != f]), None, seed=f)
+        parts.append(fitted.predict(pool, list(ids[fold == f])))
+    out = PlannerOutputs.concat(parts)
+    return out, aggregate_clips(frame_criteria(pool, out), list(ids))["DE"]
+
+
+def _reference_key(pool, folds: int) -> tuple:
+    """What the reference depends on: the pool's fingerprint (clip metadata), its clip ids, and a
+    sha256 of every frame array the reference reads (ego state, recorded future and its mask, command)."""
+    import hashlib
+    h = hashlib.sha256()
+    for col in ("speed", "accel", "yaw_rate"):
+        h.update(np.ascontiguousarray(pool.frames[col].to_numpy(np.float64)).tobytes())
+    for a in (pool.ego_fut, pool.ego_fut_mask, pool.command_index):
+        h.update(np.ascontiguousarray(a).tobytes())
+    return pool.fingerprint, tuple(str(c) for c in pool.clips.index), int(folds), h.hexdigest()
+
+
+def _reference(pool, folds):
+    import torch
+    folds = int(folds)
+    if folds < 2:
+        raise SelectionError(f"reference_de: folds must be >= 2, got {folds}")
+    key = _reference_key(pool, folds)
+    got = _REFERENCE_CACHE.get(key)
+    if got is None:
+        with torch.random.fork_rng(devices=[]):  # the fits seed torch: leave the caller's RNG as it was
+            got = _fit_reference(pool, folds)
+        _REFERENCE_CACHE.clear()  # one pool at a time: a long-lived app does not accumulate pools
+        _REFERENCE_CACHE[key] = got
+    return got
+
+
+def reference_outputs(pool, folds: int = REFERENCE_FOLDS):
+    """PlannerOutputs of every clip of ``pool`` (in fold order) from the reference planner fitted on
+    the clips outside its fold (out-of-fold; :func:`fold_of`): ego state and recorded ego trajectory
+    only, never a box, which is what DE already reads. The fit of fold f is seeded f, so the result
+    depends on the pool alone; cached per pool fingerprint, clip set and folds (one pool at a time:
+    the rounds of a loop fit it once), and returned as a copy."""
+    out = _reference(pool, folds)[0]
+    return out.take(np.arange(out.n_frames))
+
+
+def reference_de(pool, candidates, folds: int = REFERENCE_FOLDS) -> pd.Series:
+    """Each candidate's DE (m, mean over its key frames) under :func:`reference_outputs`: a float64
+    Series indexed by the candidates."""
+    return _reference(pool, folds)[1].reindex([str(c) for c in candidates]).astype(np.float64)
+
+
 # --------------------------------------------------------------------------- the strategy
 def _leaf_codes(clips: pd.DataFrame) -> tuple[np.ndarray, pd.MultiIndex]:
     """(N,) leaf code per clip and the leaves as a (subset, category) MultiIndex in canonical order."""
@@ -151,14 +230,15 @@ def _leaf_codes(clips: pd.DataFrame) -> tuple[np.ndarray, pd.MultiIndex]:
 def activead_plus_selection(pool, outputs, n: int, labeled=(), alpha: float = 1.0, beta: float = 1.0,
                             eps_a: float = EPS_A, delta_d: float = DELTA_D, gamma: float = 1.0,
                             quotas: str = "deficit", normalise: str = "leaf", bins: bool = True,
-                            pick: str = "score", use=CRITERIA, seed: int = 0,
+                            pick: str = "score", use=CRITERIA, de: str = "total", seed: int = 0,
                             allow_fewer: bool = False) -> Selection:
     """n unlabeled clips by ActiveAD-plus (module docstring). Deterministic; ``seed`` is recorded only.
 
     Selection.scores has every candidate's DE, SC, AU, their normalised values, the score and a rank
-    (1 = picked first: the picks in leaf order, then the rest by score)."""
+    (1 = picked first: the picks in leaf order, then the rest by score); with ``de="reducible"`` DE is
+    the reducible part and DE_total, DE_ref hold the planner's and the reference's DE (m)."""
     for name, val, allowed in (("quotas", quotas, QUOTAS), ("normalise", normalise, NORMALISE),
-                               ("pick", pick, PICKS)):
+                               ("pick", pick, PICKS), ("de", de, DE_KINDS)):
         if val not in allowed:
             raise SelectionError(f"activead-plus: {name} must be one of {', '.join(allowed)}, got {val!r}")
     if not np.isfinite(gamma) or gamma < 0:
@@ -170,6 +250,12 @@ def activead_plus_selection(pool, outputs, n: int, labeled=(), alpha: float = 1.
     use = tuple(use)
     outputs = as_outputs(outputs)
     scores = clip_scores(pool, outputs, cands, alpha, beta, eps_a, delta_d, use)
+    extra = None
+    if de == "reducible":
+        extra = pd.DataFrame({"DE_total": scores["DE"], "DE_ref": reference_de(pool, cands)})
+        raw = scores[list(CRITERIA) + ["n_frames"]].copy()
+        raw["DE"] = extra["DE_total"] - extra["DE_ref"]
+        scores = normalise_and_rank(raw, alpha, beta, use)
     codes, leaves = _leaf_codes(clips)
     n_leaf = len(leaves)
     cand_codes = codes[keep]
@@ -180,6 +266,8 @@ def activead_plus_selection(pool, outputs, n: int, labeled=(), alpha: float = 1.
             if len(idx):
                 parts.append(normalise_and_rank(scores.loc[idx, list(CRITERIA)], alpha, beta, use))
         scores = pd.concat(parts).reindex(scores.index) if parts else scores
+    if extra is not None:
+        scores = scores.join(extra)
     total = np.bincount(codes, minlength=n_leaf)
     avail = np.bincount(cand_codes, minlength=n_leaf)
     if quotas == "deficit":
@@ -214,6 +302,7 @@ def activead_plus_selection(pool, outputs, n: int, labeled=(), alpha: float = 1.
     scores["rank"] = pd.Series(np.arange(1, len(order) + 1), index=order).reindex(scores.index).to_numpy()
     params = {"n": int(n), "alpha": float(alpha), "beta": float(beta), "eps_a": float(eps_a),
               "delta_d": float(delta_d), "gamma": float(gamma), "quotas": quotas, "normalise": normalise,
-              "bins": bool(bins), "pick": pick, "use": list(use), "tau_c": float(pool.tau_c),
+              "bins": bool(bins), "pick": pick, "use": list(use), "de": de,
+              "tau_c": float(pool.tau_c),
               "seed": int(seed), "allow_fewer": bool(allow_fewer)}
     return Selection(ids=picked, strategy="activead-plus", params=params, scores=scores)

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from curation.benchmark import PRESETS, parse_eval_splits, parse_fractions, parse_strategies
+from curation.benchmark import PRESETS, parse_eval_splits, parse_fractions, parse_gammas, parse_strategies
 from curation.errors import ActiveADError
 
 
@@ -25,6 +25,11 @@ def run_cli(*args):
     ("--budgets", "a", "fractions"),
     ("--eval-split", "val,holdout", "unknown or repeated split 'holdout'"),
     ("--eval-split", "train", "unknown or repeated split 'train'"),
+    ("--gammas", "0,-0.5", "--gammas must be distinct finite numbers >= 0"),
+    ("--gammas", "0.5,0.5", "--gammas must be distinct finite numbers >= 0"),
+    ("--gammas", "nan", "--gammas must be distinct finite numbers >= 0"),
+    ("--gammas", "0.1234561,0.1234562", "--gammas must be distinct finite numbers >= 0"),  # one run name
+    ("--gammas", "half", "--gammas must be comma-separated numbers"),
 ])
 def test_bad_bench_flags_one_line(dataset, tmp_path, flag, value, needle):
     root, version, _ = dataset
@@ -51,6 +56,7 @@ def test_bad_engine_or_jobs_is_refused_before_the_pool_opens(tmp_path, args, nee
 def test_parsers_accept_good_values(pool):
     assert parse_fractions("0.1, 0.2,0.3") == (0.1, 0.2, 0.3)
     assert parse_strategies("random,activead-plus") == ("random", "activead-plus")
+    assert parse_gammas("0, 0.5,1") == (0.0, 0.5, 1.0) and parse_gammas("none") == () and parse_gammas("-0") == (0.0,)
     held_out = sorted(set(pool.clips.split.dropna()) - {"train"})
     assert parse_eval_splits(",".join(held_out), pool) == tuple(held_out)
     with pytest.raises(ActiveADError):

@@ -175,3 +175,58 @@ def test_typical_picks_and_their_need_for_embeddings(pool):
     out = _outputs(pool, seed=5)
     with pytest.raises(Exception, match="embedding"):
         activead_plus_selection(pool, out, 5, pick="typical")
+
+
+# ----------------------------------------------------------------- reducible DE (RHO-LOSS)
+def test_fold_of_is_balanced_and_order_free():
+    from curation.select.plus import fold_of
+    ids = [f"clip-{i:03d}" for i in range(23)]
+    f = fold_of(ids, 5)
+    sizes = np.bincount(f, minlength=5)
+    assert sizes.sum() == 23 and sizes.max() - sizes.min() <= 1
+    rev = fold_of(ids[::-1], 5)
+    assert rev[::-1].tolist() == f.tolist()  # a clip's fold does not depend on the order it is asked in
+
+
+def test_reference_is_out_of_fold(pool):
+    """The reference DE of a clip is that of an ego-MLP fitted without the clip's fold (seed = fold)."""
+    from curation.planner import get_planner
+    from curation.select.criteria import aggregate_clips, frame_criteria
+    from curation.select.plus import _REFERENCE_CACHE, fold_of, reference_de
+    ids = [str(c) for c in pool.clips.index]
+    ref = reference_de(pool, ids, folds=3)
+    fold = fold_of(ids, 3)
+    arr = np.asarray(ids, dtype=object)
+    f = int(fold[0])
+    fitted = get_planner("ego-mlp", device="cpu").fit(pool, list(arr[fold != f]), None, seed=f)
+    mine = aggregate_clips(frame_criteria(pool, fitted.predict(pool, list(arr[fold == f]))), list(arr[fold == f]))
+    assert np.allclose(ref.loc[list(arr[fold == f])].to_numpy(), mine["DE"].to_numpy(), atol=1e-9)
+    _REFERENCE_CACHE.clear()  # fitted again from nothing: the same bytes, and the caller's torch RNG untouched
+    import torch
+    torch.manual_seed(11)
+    want = torch.rand(3)
+    torch.manual_seed(11)
+    assert reference_de(pool, ids, folds=3).to_numpy().tobytes() == ref.to_numpy().tobytes()
+    assert torch.equal(torch.rand(3), want)
+    with pytest.raises(SelectionError, match="folds"):
+        reference_de(pool, ids, folds=1)
+
+
+def test_reducible_de_ignores_what_the_reference_also_gets_wrong(pool):
+    """With the reference's own plans as the round's outputs every clip's reducible DE is 0; a clip
+    whose plans are then pushed 3 m off is the one its leaf ranks first, however fast the others."""
+    from curation.select.plus import REFERENCE_FOLDS, reference_outputs
+    out = reference_outputs(pool, REFERENCE_FOLDS)
+    c = pool.clips
+    leaf = c.groupby(["subset", "category"]).size().idxmax()  # the largest leaf
+    members = c.index[(c.subset == leaf[0]) & (c.category == leaf[1])]
+    slow = str(c.loc[members, "avg_speed"].idxmin())
+    rows = np.flatnonzero(np.isin(pool.frames["clip_id"].to_numpy()[pool.rows_for_tokens(out.sample_token)], [slow]))
+    out.ego_plan[rows] += 3.0
+    sel = activead_plus_selection(pool, out, 10, de="reducible", use=("DE",), bins=False)
+    sc = sel.scores
+    assert np.allclose(sc["DE"], sc["DE_total"] - sc["DE_ref"])
+    assert sc.loc[slow, "DE"] > 2.0 and np.allclose(sc.drop(index=slow)["DE"], 0.0, atol=1e-9)
+    assert slow in sel.ids and sel.params["de"] == "reducible"
+    with pytest.raises(SelectionError, match="de must be one of"):
+        activead_plus_selection(pool, out, 10, de="nope")

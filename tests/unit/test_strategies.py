@@ -164,3 +164,23 @@ def test_one_declaration_reaches_every_front_end(toy_strategy, pool, dataset, tm
     assert "worst-de" in nb.strategy_names()
     sel = nb.select_by_command(pool, "wde", 2, outputs=_outputs(pool), power=2.0)
     assert sel.ids == [r["id"] for r in d["selected"]]
+
+
+@pytest.mark.parametrize("extra", [["--quota-gamma", "0.5"], ["--de", "total"]])
+def test_a_plus_manifest_records_its_params_under_their_own_names(pool, dataset, tmp_path, capsys, monkeypatch, extra):
+    """A non-default quota γ (the selection function's ``gamma``) and a ``de`` equal to activead-plus's
+    default but not plus-reducible's are recorded by field name, so verify re-runs the same pick."""
+    from curation.outputs import save_outputs
+    root, version, _ = dataset
+    op = str(tmp_path / "o.npz")
+    save_outputs(op, _outputs(pool))
+    name = "activead-plus" if extra[0] == "--quota-gamma" else "plus-reducible"
+    out = str(tmp_path / "m.json")
+    code, _, err = run(["select", name, "--dataroot", root, "--version", version, "--outputs", op, "--n", "6",
+                        *extra, "--out", out], capsys, monkeypatch)
+    assert code == 0, err
+    params = json.load(open(out))["params"]
+    key = extra[0].removeprefix("--").replace("-", "_")
+    assert params[key] == (0.5 if key == "quota_gamma" else "total")
+    code, text, err = run(["manifest", "verify", out], capsys, monkeypatch)
+    assert code == 0 and text.startswith("OK"), text + err
