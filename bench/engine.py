@@ -157,4 +157,5 @@ def score_bench(a) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from curation.errors import run_script
+    run_script(main, "bench/engine.py")

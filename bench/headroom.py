@@ -229,4 +229,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from curation.errors import run_script
+    run_script(main, "bench/headroom.py")

@@ -49,9 +49,9 @@ def main(argv=None) -> int:
     from curation.pool.writer import atomic_write_json
     from model.common import set_threads
     threads = set_threads()
-    pool = open_pool(args.dataroot, args.version)
     paths = [p for p in args.checkpoints.split(",") if p.strip()]
-    fitted = {p: ModelRef(p).load() for p in paths}
+    fitted = {p: ModelRef(p).load() for p in paths}  # a bad checkpoint fails before the pool is read
+    pool = open_pool(args.dataroot, args.version)
     rows = []
     for sp_name in [s for s in args.splits.split(",") if s.strip()]:
         sp = pool.split(sp_name)
@@ -69,4 +69,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from curation.errors import run_script
+    run_script(main, "bench/inference.py")

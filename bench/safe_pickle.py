@@ -48,4 +48,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from curation.errors import run_script
+    run_script(main, "bench/safe_pickle.py")

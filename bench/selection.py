@@ -142,4 +142,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    from curation.errors import run_script
+    run_script(main, "bench/selection.py")

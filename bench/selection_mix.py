@@ -64,4 +64,5 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from curation.errors import run_script
+    run_script(main, "bench/selection_mix.py")

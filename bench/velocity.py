@@ -87,9 +87,9 @@ def main(argv=None) -> int:
     from curation.pool.writer import atomic_write_json
     from model.common import set_threads
     set_threads()
+    fitted = ModelRef(args.checkpoint).load()  # a bad checkpoint fails before the pool is read
     pool = open_pool(args.dataroot, args.version)
     sp = pool.split(args.split)
-    fitted = ModelRef(args.checkpoint).load()
     outputs = fitted.predict(sp, sp.clip_ids)
     labels = Oracle(pool).reveal(list(sp.clip_ids))
     lrows = labels.rows_for_tokens(sp.frames["sample_token"].to_numpy(dtype=str)[sp.frame_rows(list(sp.clip_ids))])
@@ -108,4 +108,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from curation.errors import run_script
+    run_script(main, "bench/velocity.py")

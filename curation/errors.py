@@ -40,3 +40,16 @@ class OutputsError(ActiveADError):
 
 class LabelAccessError(ActiveADError):
     """Labels of a clip were asked for before the Oracle revealed them."""
+
+
+def run_script(main, prog: str):
+    """Run a script's ``main()`` the way the CLI runs a command: a domain error (or a missing file)
+    prints as one line ``<prog>: error: ...`` on stderr and exits 2; otherwise exit with main's return
+    value (None: 0). For the ``bench/`` scripts."""
+    import sys
+    try:
+        rv = main()
+    except (ActiveADError, FileNotFoundError) as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    sys.exit(rv if isinstance(rv, int) and not isinstance(rv, bool) else 0)

@@ -51,3 +51,15 @@ def test_velocity_reports_the_head_beside_the_still_baseline(checkpoint, dataset
     res = json.loads(out.read_text())
     assert res["agents"] > 0 and {"still", "mode", "head"} <= set(res)
     assert res["config"]["planner"] == "motion-bev"
+
+
+@pytest.mark.parametrize("script,flag", [("velocity", "--checkpoint"), ("inference", "--checkpoints")])
+def test_a_missing_checkpoint_is_one_line(script, flag, tmp_path):
+    """A bench script reports a domain error as the CLI does: one line on stderr, exit 2."""
+    import subprocess
+    import sys
+    path = Path(__file__).parents[2] / "bench" / f"{script}.py"
+    r = subprocess.run([sys.executable, str(path), flag, str(tmp_path / "nope.ckpt")], capture_output=True,
+                       text=True)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr == f"bench/{script}.py: error: {tmp_path / 'nope.ckpt'}: checkpoint not found\n"
