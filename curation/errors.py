@@ -42,14 +42,19 @@ class LabelAccessError(ActiveADError):
     """Labels of a clip were asked for before the Oracle revealed them."""
 
 
+def exit_one_line(prog: str, error) -> None:
+    """Print ``<prog>: error: <error>`` as one line on stderr and exit 2 (the CLI's and the scripts' way)."""
+    import sys
+    print(f"{prog}: error: {error}", file=sys.stderr)
+    sys.exit(2)
+
+
 def run_script(main, prog: str):
-    """Run a script's ``main()`` the way the CLI runs a command: a domain error (or a missing file)
-    prints as one line ``<prog>: error: ...`` on stderr and exits 2; otherwise exit with main's return
-    value (None: 0). For the ``bench/`` scripts."""
+    """Run a script's ``main()``: a domain error (or a missing file) is :func:`exit_one_line`;
+    otherwise exit with main's return value (None: 0). For the ``bench/`` scripts."""
     import sys
     try:
         rv = main()
     except (ActiveADError, FileNotFoundError) as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        sys.exit(2)
+        exit_one_line(prog, e)
     sys.exit(rv if isinstance(rv, int) and not isinstance(rv, bool) else 0)

@@ -259,6 +259,9 @@ def load_outputs(path: str) -> PlannerOutputs:
     for k, kind in dtypes.items():
         if not np.issubdtype(kw[k].dtype, kind):
             raise OutputsError(f"{path}: key '{k}' has dtype {kw[k].dtype}, expected {kind.__name__}")
+    for k in OPTIONAL:  # converted to float32: a str or complex member would not be
+        if k in kw and kw[k].dtype.kind not in "biuf":
+            raise OutputsError(f"{path}: key '{k}' has dtype {kw[k].dtype}, expected a real number dtype")
     if kw["sample_token"].dtype.kind not in "US":
         raise OutputsError(f"{path}: key 'sample_token' has dtype {kw['sample_token'].dtype}, expected str")
     try:
@@ -279,10 +282,5 @@ def _read_members(path: str, z) -> dict:
         if k not in keys:
             raise OutputsError(f"{path}: key '{k}' is missing")
     kw = {k: z[k] for k in required}
-    for k in OPTIONAL:
-        if k in keys:
-            a = z[k]  # read once: each z[k] decompresses the member again
-            if a.dtype.kind not in "biuf":  # a str or complex member would not convert to float32
-                raise OutputsError(f"{path}: key '{k}' has dtype {a.dtype}, expected a real number dtype")
-            kw[k] = a
+    kw.update({k: z[k] for k in OPTIONAL if k in keys})  # each z[k] decompresses its member: read once
     return kw

@@ -187,13 +187,13 @@ def vad_to_outputs(results, infos, results_path: str = "<results>", infos_path: 
         pos_l = boxes[keep, None, None, :2] + np.cumsum(trajs[keep].reshape(-1, K, 6, 2), axis=2)
         pos3 = np.concatenate([pos_l, np.broadcast_to(boxes[keep, None, None, 2:3], pos_l.shape[:-1] + (1,))], -1)
         traj_e = (pos3 @ R.T + t)[..., :2]
-        if vel_l is not None and boxes.shape[1] >= 9:  # vx, vy (m/s, LiDAR frame): rotated, not moved
-            v = boxes[keep, 7:9]
-            vel_l.append(np.concatenate([v, np.zeros((len(v), 1))], 1) @ R.T[:, :2])
-        elif vel_l is not None and n:
-            vel_l = None  # a sample's boxes without velocities: the import carries none
-        elif vel_l is not None:
-            vel_l.append(np.zeros((0, 2)))
+        if vel_l is not None:  # vx, vy (m/s, LiDAR frame, horizontal): rotated, not moved
+            if boxes.shape[1] >= 9:
+                vel_l.append(boxes[keep, 7:9] @ R[:2, :2].T)
+            elif n:
+                vel_l = None  # a sample's boxes without velocities: the import carries none
+            else:
+                vel_l.append(np.zeros((0, 2)))
         tokens.append(str(info["token"]))
         counts.append(int(keep.sum()))
         xy_l.append(centre[:, :2])
@@ -202,6 +202,9 @@ def vad_to_outputs(results, infos, results_path: str = "<results>", infos_path: 
         traj_l.append(traj_e)
         prob_l.append(prob[keep])
     K = traj_l[0].shape[1] if traj_l and traj_l[0].size else 6
+    vel = np.concatenate(vel_l) if vel_l else None
+    if vel is not None and not np.isfinite(vel).all():
+        vel = None  # a NaN velocity (a box without a neighbour): none imported
     out = PlannerOutputs(
         sample_token=np.asarray(tokens, dtype=str), ego_plan=np.asarray(plans).reshape(-1, 3, 6, 2),
         agent_offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
@@ -210,8 +213,7 @@ def vad_to_outputs(results, infos, results_path: str = "<results>", infos_path: 
         agent_class=np.concatenate(cls_l) if cls_l else np.zeros(0),
         agent_traj=np.concatenate([x.reshape(-1, K, 6, 2) for x in traj_l]) if traj_l else np.zeros((0, 6, 6, 2)),
         agent_mode_prob=np.concatenate([x.reshape(-1, K) for x in prob_l]) if prob_l else np.zeros((0, 6)),
-        agent_velocity=vel if (vel := np.concatenate(vel_l) if vel_l else None) is not None
-        and np.isfinite(vel).all() else None)  # NaN velocities (a box without a neighbour): none imported
+        agent_velocity=vel)
     return out, had_scores
 
 

@@ -6,7 +6,7 @@ import sys
 
 from curation.cli import pool_cmds  # noqa: F401  (registers commands)
 from curation.cli.app import app
-from curation.errors import ActiveADError
+from curation.errors import ActiveADError, exit_one_line
 
 for _mod in ("sim_cmds", "select_cmds", "planner_cmds", "loop_cmds", "app_cmds", "similar_cmds", "export_cmds"):
     try:
@@ -41,12 +41,8 @@ def main() -> None:
     except typer.Abort:
         print("activead: aborted", file=sys.stderr)
         sys.exit(1)
-    except ActiveADError as e:
-        print(f"activead: error: {e}", file=sys.stderr)
-        sys.exit(2)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"activead: error: {e}", file=sys.stderr)
-        sys.exit(2)
+    except (ActiveADError, ValueError, FileNotFoundError) as e:
+        exit_one_line("activead", e)
     except Exception as e:
         usage = _click_error(e)
         if usage is None:

@@ -52,7 +52,7 @@ DE_KINDS = ("total", "reducible")
 TYPICALITY_K = 20  # neighbours of the typicality density (TypiClust's choice)
 REFERENCE_PLANNER = "ego-mlp"  # the reference of de="reducible": no LiDAR, no labels, seconds to fit
 REFERENCE_FOLDS = 5
-_REFERENCE_CACHE: dict = {}    # (pool fingerprint, clip ids, folds) -> (N,) reference DE of every clip
+_REFERENCE_CACHE: dict = {}    # _reference_key(pool, folds) -> (reference outputs, DE of every clip)
 
 
 # --------------------------------------------------------------------------- kernels
