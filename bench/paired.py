@@ -1,0 +1,80 @@
+"""Strategies against a baseline, paired by seed, from one or more benchmark folders' results.
+
+    .venv/bin/python bench/paired.py bench/results/2026-12-22/selection-reducible \
+        --strategies activead-plus,plus-no-criteria,plus-reducible,plus-reducible-all
+    .venv/bin/python bench/paired.py bench/results/2026-12-22/selection-reducible \
+        bench/results/2026-12-22/selection-reducible-seeds345 --strategies plus-no-criteria,plus-reducible
+
+Per eval split (VAD's metric), budget and strategy: the seed mean and std of L2 avg (m) and
+collision avg (%); the ratio of the means to the baseline's; the mean of the seed-paired difference
+and twice its std (2σ: a difference is called beyond the seeds' spread when |mean| > 2σ); and the
+L2 avg over the 100 % planner's. Rows of several folders are pooled (their seeds must differ).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+import pandas as pd
+
+METRICS = ("L2_avg", "col_avg")
+
+
+def paired_table(results: pd.DataFrame, strategies, baseline: str = "random", budgets=(0.2, 0.3),
+                 split: str = "val", evaluation: str = "vad") -> pd.DataFrame:
+    """One row per (strategy, budget): n seeds, mean/std, ratio to the baseline, paired diff and 2σ
+    per metric, and L2 / 100 %."""
+    r = results[(results.eval_split == split) & (results.evaluation == evaluation) & results.metric.isin(METRICS)]
+    v = r.set_index(["strategy", "budget", "metric", "seed"]).value.sort_index()
+    full = r[(r.strategy == "full") & (r.metric == "L2_avg")].value.mean()
+    rows = []
+    for s in strategies:
+        for b in budgets:
+            row = {"strategy": s, "budget": b}
+            for m in METRICS:
+                a, base = v.get((s, b, m)), v.get((baseline, b, m))
+                if a is None or base is None:
+                    break
+                diff = (a - base).dropna()
+                row.update({"n": len(diff), f"{m}": a.mean(), f"{m}_std": a.std(), f"{m}/base": a.mean() / base.mean(),
+                            f"{m}_diff": diff.mean(), f"{m}_2sigma": 2 * diff.std()})
+            else:
+                row["L2/100%"] = row["L2_avg"] / full
+                rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("folders", nargs="+", help="benchmark folders (each with results.parquet)")
+    ap.add_argument("--strategies", required=True, help="comma-separated strategies")
+    ap.add_argument("--baseline", default="random")
+    ap.add_argument("--budgets", default="0.2,0.3")
+    ap.add_argument("--splits", default="val,test")
+    args = ap.parse_args(argv)
+    from curation.benchmark import parse_fractions
+    from curation.errors import ActiveADError
+    parts = []
+    for d in args.folders:
+        path = os.path.join(d, "results.parquet")
+        if not os.path.exists(path):
+            raise ActiveADError(f"{path}: file not found")
+        parts.append(pd.read_parquet(path))
+    results = pd.concat(parts, ignore_index=True)
+    dup = results.duplicated(["strategy", "budget", "seed", "eval_split", "evaluation", "metric"])
+    if dup.any():
+        x = results[dup].iloc[0]
+        raise ActiveADError(f"{', '.join(args.folders)}: seed {x.seed} of '{x.strategy}' at {x.budget} is in more "
+                            f"than one folder")
+    strategies = [s for s in args.strategies.split(",") if s.strip()]
+    with pd.option_context("display.width", 200, "display.max_columns", 30):
+        for split in [s for s in args.splits.split(",") if s.strip()]:
+            t = paired_table(results, strategies, args.baseline, parse_fractions(args.budgets), split)
+            print(f"\n{split}, against {args.baseline} (paired by seed; L2 m, collision %):")
+            print(t.round(4).to_string(index=False))
+
+
+if __name__ == "__main__":
+    from curation.errors import run_script
+    run_script(main, "bench/paired.py")
