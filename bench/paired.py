@@ -6,8 +6,9 @@
         bench/results/2026-12-22/selection-reducible-seeds345 --strategies plus-no-criteria,plus-reducible
 
 Per eval split (VAD's metric), budget and strategy: the seed mean and std of L2 avg (m) and
-collision avg (%); the ratio of the means to the baseline's; the mean of the seed-paired difference
-and twice its std (2σ: a difference is called beyond the seeds' spread when |mean| > 2σ); and the
+collision avg (%) (the population std, as REPORT.md's tables); the ratio of the means to the
+baseline's; the mean of the seed-paired difference and twice its sample std (2σ, ddof 1, the more
+cautious: a difference is called beyond the seeds' spread when |mean| > 2σ); and the
 L2 avg over the 100 % planner's. Rows of several folders are pooled (their seeds must differ).
 """
 
@@ -37,7 +38,7 @@ def paired_table(results: pd.DataFrame, strategies, baseline: str = "random", bu
                 if a is None or base is None:
                     break
                 diff = (a - base).dropna()
-                row.update({"n": len(diff), f"{m}": a.mean(), f"{m}_std": a.std(), f"{m}/base": a.mean() / base.mean(),
+                row.update({"n": len(diff), f"{m}": a.mean(), f"{m}_std": a.std(ddof=0), f"{m}/base": a.mean() / base.mean(),
                             f"{m}_diff": diff.mean(), f"{m}_2sigma": 2 * diff.std()})
             else:
                 row["L2/100%"] = row["L2_avg"] / full
