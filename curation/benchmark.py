@@ -679,6 +679,18 @@ def val_ranking(results: pd.DataFrame, strategies, budgets=(0.2, 0.3), split: st
     return pd.DataFrame(rows).sort_values(["relative", "strategy"]).reset_index(drop=True)
 
 
+def val_default(rank: pd.DataFrame, baseline: str = "random") -> str | None:
+    """The strategy a default is taken from, given :func:`val_ranking`'s rows: the best-ranked one
+    whose L2_avg is no worse than the baseline's at every budget of the ranking. A lead on
+    collision alone does not count (at the default pool's size collision's seed spread is as large
+    as the differences between strategies). None when no strategy qualifies."""
+    l2 = [c for c in rank.columns if c.startswith("L2_avg@")]
+    for _, row in rank.iterrows():
+        if row["strategy"] != baseline and l2 and all(row[c] <= 1.0 for c in l2):
+            return str(row["strategy"])
+    return None
+
+
 def check_complete(results: pd.DataFrame, preset: Preset) -> list[str]:
     """Problems that make the report incomplete: missing rows or non-finite main metrics."""
     bad = []
@@ -746,8 +758,11 @@ def write_report(out_dir: str, results: pd.DataFrame, extra: dict, preset: Prese
             parts.append(f"## {name} [{split}, {kind}]\n\n{t}\n")
     rank = val_ranking(results, [x for x in TABLE3 if x != "ego-diversity"] + ["random"])
     if len(rank):
+        best = val_default(rank)
         parts.append("## Choosing on val: mean ratio to random of L2_avg and col_avg at 20 % and 30 % "
-                     f"(`{EVALUATIONS[0]}` metric; lower is better)\n\n" + _markdown(rank) + "\n")
+                     f"(`{EVALUATIONS[0]}` metric; lower is better)\n\n" + _markdown(rank) + "\n\n"
+                     "The default is the best-ranked strategy whose L2_avg is at most random's at every "
+                     f"budget: **{best or 'none qualifies'}**.\n")
     app = appendix(results, preset)
     if app:
         parts.append(f"# Appendix: perception and prediction (`{PERCEPTION}`)\n\n{APPENDIX_NOTE}\n")

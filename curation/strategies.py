@@ -418,9 +418,11 @@ register(Strategy("plus-reducible-all", variant(PlusParams, de="reducible"), _PL
 
 
 #: ``activead curate``'s strategy when none is given, and why: chosen on val by
-#: curation.benchmark.val_ranking (mean ratio to random of L2 and collision at 20 % and 30 %, VAD's
-#: metric, 3 seeds); test was only reported. Re-choose it when the benchmark is re-run.
+#: curation.benchmark.val_default (the best of val_ranking, the mean ratio to random of L2 and
+#: collision at 20 % and 30 %, VAD's metric, 3 seeds, whose L2 is no worse than random's at both
+#: budgets); test was only reported. Re-choose it when the benchmark is re-run.
 CURATE_DEFAULT = "plus-no-criteria"
-CURATE_DEFAULT_WHY = ("it ranked first on val in bench/results/2026-12-16 (mean ratio to random of L2 and "
-                      "collision at 20 % and 30 %: 0.983; random 1.000, activead 1.003, activead-plus 1.021), "
-                      "and was the only strategy better than random there")
+CURATE_DEFAULT_WHY = ("on val in bench/results/2026-12-22/paper (the whole paper preset) it is the best-ranked "
+                      "strategy whose L2 is no worse than random's at 20 % and 30 % (mean ratio to random of L2 and "
+                      "collision 0.947, L2 0.991 / 0.993 of random's); the two ranked above it, plus-ed-quotas and "
+                      "activead-plus, lead on collision alone and are worse than random on L2")
