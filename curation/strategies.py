@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 
 from curation.errors import SelectionError
 from curation.select.criteria import CRITERIA, DELTA_D, EPS_A
+from curation.select.plus import DE_KINDS, NORMALISE, PICKS, QUOTAS, activead_plus_selection
 
 NEEDS = ("outputs", "embedding", "sensors")
 
@@ -365,37 +366,20 @@ register(Strategy("ra+de+sc+au", ActiveADParams, _activead, _random_init, needs=
 @dataclass(frozen=True)
 class PlusParams(ActiveADParams):
     quota_gamma: float = param(1.0, "γ of the per-leaf quotas of the queried clips.", min=0.0)
-    quotas: str = param("deficit", "How queried clips are spread over the leaves.", choices=("deficit", "proportional"))
-    normalise: str = param("leaf", "Min-max normalise the criteria per leaf or over the pool.", choices=("leaf", "pool"))
+    quotas: str = param("deficit", "How queried clips are spread over the leaves.", choices=QUOTAS)
+    normalise: str = param("leaf", "Min-max normalise the criteria per leaf or over the pool.", choices=NORMALISE)
     bins: bool = param(True, "Spread each leaf's picks over speed bins.")
     pick: str = param("score", "Inside a bin: the best score, the bin's centre clip, the most typical clip, "
                                "or the best score among the more typical half; with bins off: the top scores, "
                                "farthest-first among a few times the quota of top scores (kcenter), or a draw "
                                "∝ score (sample).",
-                      choices=("score", "centre", "typical", "typical-score", "kcenter", "sample"))
+                      choices=PICKS)
     de: str = param("total", "DE as it is, its reducible part (minus the DE of an out-of-fold ego-status MLP "
                              "fitted on the pool's recorded trajectories), or the disagreement of an ensemble of "
-                             "ego-status MLPs fitted on the labeled clips.", choices=("total", "reducible", "epistemic"))
+                             "ego-status MLPs fitted on the labeled clips.", choices=DE_KINDS)
 
 
-def _plus_query():
-    from curation.select.plus import activead_plus_selection
-    return outputs_query(activead_plus_selection, "activead-plus", rename={"quota_gamma": "gamma"})
-
-
-def _lazy(make: Callable) -> Callable:
-    """A query built on first use (keeps heavy imports out of the registry's import)."""
-    box: list = []
-
-    def query(*a):
-        if not box:
-            box.append(make())
-        return box[0](*a)
-
-    return query
-
-
-_PLUS = _lazy(_plus_query)
+_PLUS = outputs_query(activead_plus_selection, "activead-plus", rename={"quota_gamma": "gamma"})
 register(Strategy("activead-plus", PlusParams, _PLUS, _ego_diversity_init, needs=("outputs",),
                   help="ActiveAD-plus: per-leaf deficit quotas, criteria normalised per leaf, speed bins."))
 register(Strategy("plus-no-criteria", variant(PlusParams, pick="centre"), _PLUS, _ego_diversity_init,
