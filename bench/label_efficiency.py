@@ -70,9 +70,14 @@ def pooled(folders) -> pd.DataFrame:
     return rows.drop_duplicates(KEYS).reset_index(drop=True)
 
 
+def l2_rows(rows: pd.DataFrame, split: str) -> pd.DataFrame:
+    """The rows of VAD's L2 avg on ``split``."""
+    return rows[(rows.eval_split == split) & (rows.evaluation == "vad") & (rows.metric == "L2_avg")]
+
+
 def curve(rows: pd.DataFrame, split: str) -> tuple[np.ndarray, np.ndarray]:
     """Random's budgets (ascending) and seed-mean L2 avg on ``split``, with the 100 % planner at 1.0."""
-    r = rows[(rows.eval_split == split) & (rows.evaluation == "vad") & (rows.metric == "L2_avg")]
+    r = l2_rows(rows, split)
     pts = r[r.strategy == "random"].groupby("budget").value.mean()
     full = r[r.strategy == "full"].value
     if len(full):
@@ -83,9 +88,10 @@ def curve(rows: pd.DataFrame, split: str) -> tuple[np.ndarray, np.ndarray]:
     return pts.index.to_numpy(dtype=np.float64), pts.to_numpy(dtype=np.float64)
 
 
-def efficiency_rows(rows: pd.DataFrame, strategies, budgets, split: str) -> list[dict]:
-    b, y = curve(rows, split)
-    r = rows[(rows.eval_split == split) & (rows.evaluation == "vad") & (rows.metric == "L2_avg")]
+def efficiency_rows(rows: pd.DataFrame, strategies, budgets, split: str, b: np.ndarray, y: np.ndarray) -> list[dict]:
+    """Per strategy and budget on ``split``: its seed-mean L2 avg and the budget at which random's
+    curve (``b``, ``y`` from :func:`curve`) reaches it, with the targets' equivalent budgets."""
+    r = l2_rows(rows, split)
     full = float(y[-1]) if len(b) and b[-1] == 1.0 else float("nan")
     out = []
     for s in ("random", *strategies):
@@ -129,7 +135,7 @@ def main(argv=None) -> None:
                           for x, v, f in zip(b, y, fit)))
         print("| strategy | budget | seeds | L2 avg (m) | random-equivalent budget | efficiency |")
         print("|---|---|---|---|---|---|")
-        er = efficiency_rows(rows, strategies, budgets, split)
+        er = efficiency_rows(rows, strategies, budgets, split, b, y)
         for e in er:
             print(f"| {e['strategy']} | {100 * e['budget']:.0f} % | {e['seeds']} | {e['L2_avg']:.3f} | "
                   f"{_pct(e['equivalent_budget'])} | {e['efficiency']:.2f} |")
