@@ -9,8 +9,9 @@ evaluates each on val and test with VAD's metric and the geometric one:
 - ``ego``: the ego state only (speed, acceleration, yaw rate, command; what the ego-MLP sees);
 - ``gt-boxes``: plus the ground-truth boxes of the ``--agents`` nearest agents of the frame
   (centre, log size, yaw, class): perfect detection, for every clip;
-- ``gt-boxes+velocity``: plus each agent's velocity (its displacement to the next key frame / 0.5 s,
-  what a tracker or two LiDAR sweeps estimate);
+- ``gt-boxes+velocity``: plus each agent's velocity (its displacement to the next key frame / 0.5 s;
+  that holds 0.5 s of the agent's future, more than a tracker, which sees the past, can know:
+  bench/results/2026-12-22/velocity-tracking/ measures the difference);
 - ``gt-boxes+futures``: plus the agents' ground-truth futures (6 × 2 m): perfect detection and
   perfect motion prediction.
 

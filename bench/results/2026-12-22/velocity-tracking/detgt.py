@@ -1,12 +1,16 @@
 """Plan heads on a planner's detections, with its velocities and with the true ones.
 
-    python bench/results/2026-12-22/velocity-tracking/detgt.py CKPT OUT.json
+    python bench/results/2026-12-22/velocity-tracking/detgt.py CKPT OUT.json [MODEL,...]
 
 bench/headroom.py's ``det-boxes`` and ``det-boxes+velocity`` heads on the checkpoint's detections
 (score >= 0.3, the 16 nearest; velocity from the most likely motion mode), and
 ``det-boxes+true-velocity``: the same detections, each with the true velocity (next annotation's
 displacement / 0.5 s) of the annotation nearest to it within 2 m, 0 if none. What perfect
-velocities on these detections would give. Every train clip, 3,000 steps, seeds 0 and 1, VAD's
+velocities on these detections would give. That velocity is the displacement to the *next* key
+frame, so it knows 0.5 s of the agent's future (a braking lead car); ``det-boxes+past-velocity``
+gives each detection instead its annotation's displacement *from the previous* key frame (the same
+instance, moved into the current ego frame; 0 if none), which a perfect tracker could know at the
+time. MODEL,... picks the rows (default: all four). Every train clip, 3,000 steps, seeds 0 and 1, VAD's
 metric on val and test.
 """
 import os
@@ -29,12 +33,40 @@ from model.common import outputs_for_rows, set_threads  # noqa: E402
 N = 16
 
 
+MODELS = {"det-boxes": "dA", "det-boxes+velocity": "dA", "det-boxes+true-velocity": "gA",
+          "det-boxes+past-velocity": "qA"}
+
+
+def past_velocity(pool, labels, rows: np.ndarray, lrows: np.ndarray) -> np.ndarray:
+    """(A, 2) m/s, current ego frame: each annotation's displacement from the same instance's
+    annotation on the previous key frame of its clip / 0.5 s; 0 where there is none."""
+    X, Y, W = (pool.frames[c].to_numpy()[rows] for c in ("x", "y", "yaw"))
+    clip = pool.frames["clip_id"].to_numpy()[rows]
+    fidx = pool.frames["frame_idx"].to_numpy()[rows]
+    v = np.zeros((len(labels.xy), 2))
+    for i in range(1, len(rows)):
+        if clip[i] != clip[i - 1] or fidx[i] != fidx[i - 1] + 1:
+            continue
+        ps, pe = labels.offsets[lrows[i - 1]], labels.offsets[lrows[i - 1] + 1]
+        prev = {x: ps + k for k, x in enumerate(labels.instance[ps:pe])}
+        c0, s0, c1, s1 = np.cos(W[i - 1]), np.sin(W[i - 1]), np.cos(W[i]), np.sin(W[i])
+        for a in range(labels.offsets[lrows[i]], labels.offsets[lrows[i] + 1]):
+            b = prev.get(labels.instance[a])
+            if b is None:
+                continue
+            gx = c0 * labels.xy[b, 0] - s0 * labels.xy[b, 1] + X[i - 1] - X[i]
+            gy = s0 * labels.xy[b, 0] + c0 * labels.xy[b, 1] + Y[i - 1] - Y[i]
+            v[a] = (labels.xy[a] - (c1 * gx + s1 * gy, -s1 * gx + c1 * gy)) / 0.5
+    return v
+
+
 def data(pool, oracle, out, split: str) -> dict:
     d = H.split_data(pool, oracle, split, N)
     labels = d["labels"]
     lrows = labels.rows_for_tokens(pool.frames["sample_token"].to_numpy(dtype=str)[d["rows"]])
+    past = past_velocity(pool, labels, d["rows"], lrows)
     d["dA"], d["dM"] = H.detection_features(out, N)
-    gA = d["dA"].copy()
+    gA, qA = d["dA"].copy(), d["dA"].copy()
     off = out.agent_offsets
     for i in range(out.n_frames):
         s, e = off[i], off[i + 1]
@@ -42,6 +74,7 @@ def data(pool, oracle, out, split: str) -> dict:
         a = idx[np.argsort(np.hypot(out.agent_xy[idx, 0], out.agent_xy[idx, 1]), kind="stable")[:N]]
         ls, le = labels.offsets[lrows[i]], labels.offsets[lrows[i] + 1]
         gv = np.zeros((len(a), 2), np.float32)
+        pv = np.zeros((len(a), 2), np.float32)
         if le > ls and len(a):
             D = np.hypot(out.agent_xy[a][:, None, 0] - labels.xy[ls:le][None, :, 0],
                          out.agent_xy[a][:, None, 1] - labels.xy[ls:le][None, :, 1])
@@ -49,12 +82,14 @@ def data(pool, oracle, out, split: str) -> dict:
             ok = D[np.arange(len(a)), k] < 2.0
             v = (labels.fut[ls + k, 0] - labels.xy[ls + k]) / 0.5 * labels.fut_mask[ls + k, 0][:, None]
             gv[ok] = v[ok]
+            pv[ok] = past[ls + k][ok]
         gA[i, :len(a), H.VELOCITY] = gv / 10.0
-    d["gA"] = gA
+        qA[i, :len(a), H.VELOCITY] = pv / 10.0
+    d["gA"], d["qA"] = gA, qA
     return d
 
 
-def main(ckpt: str, out_path: str) -> None:
+def main(ckpt: str, out_path: str, models: str = ",".join(MODELS)) -> None:
     set_threads()
     pool = open_pool()
     oracle = Oracle(pool)
@@ -64,7 +99,8 @@ def main(ckpt: str, out_path: str) -> None:
     tr = sets.pop("train")
     rows = []
     for seed in (0, 1):
-        for name, key in (("det-boxes", "dA"), ("det-boxes+velocity", "dA"), ("det-boxes+true-velocity", "gA")):
+        for name in models.split(","):
+            key = MODELS[name]
             trd = dict(tr)
             trd["dA"] = tr[key]
             net = H.train(pool, trd, "det-boxes" if name == "det-boxes" else "det-boxes+velocity", seed, 3000)
@@ -79,4 +115,4 @@ def main(ckpt: str, out_path: str) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2])
+    main(*sys.argv[1:4])

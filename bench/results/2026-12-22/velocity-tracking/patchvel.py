@@ -1,12 +1,13 @@
 """A second-stage velocity: a small CNN on the raw BEV bit planes around each detection.
 
-    python bench/results/2026-12-22/velocity-tracking/patchvel.py CKPT residual|absolute [OUT.json]
+    python bench/results/2026-12-22/velocity-tracking/patchvel.py CKPT residual|absolute|weighted [OUT.json]
 
 For each detection (score >= 0.2) of the checkpoint: the 41 × 41 cells (0.5 m: 20.5 m square) of
 the BEV bit planes around it (the current sweep's three height bins above 0.3 m, density, and the
 two previous key frames' sweeps, 0.5 s and 1 s earlier), its sub-cell offset, centre, class and,
 with ``residual``, its velocity head's estimate, which the CNN then corrects (with ``absolute``
-the CNN sees no head and predicts the velocity itself). Trained with L1 on the velocity of the
+the CNN sees no head and predicts the velocity itself; ``weighted`` is ``absolute`` with each
+agent's loss weighted by 1 + its speed / 2 m/s, against the bias on fast agents). Trained with L1 on the velocity of the
 annotation nearest each train detection (within 2 m, with a next key frame; every train clip),
 3,000 steps of 256, one-cycle AdamW 2e-3, seed 0; printed on val by speed bin against the head
 (bench/velocity.py's matching). With OUT.json, also detgt.py's plan heads (seeds 0 and 1) on the
@@ -136,7 +137,7 @@ def plan_heads(pool, oracle, outs: dict, vel: dict, out_path: str) -> None:
 
 def main(ckpt: str, mode: str, plan_out: str | None = None) -> None:
     set_threads()
-    residual = {"residual": True, "absolute": False}[mode]
+    residual = {"residual": True, "absolute": False, "weighted": False}[mode]
     pool = open_pool()
     oracle = Oracle(pool)
     fitted = ModelRef(ckpt).load()
@@ -153,7 +154,9 @@ def main(ckpt: str, mode: str, plan_out: str | None = None) -> None:
     for it in range(STEPS):
         b = g.choice(idx, BATCH)
         p = net(planes(tr["patches"][b]), torch.from_numpy(tr["extra"][b]))
-        loss = (p - torch.from_numpy(tr["tgt"][b])).abs().sum(-1).mean()
+        y = torch.from_numpy(tr["tgt"][b])
+        w = 1.0 + y.norm(dim=-1) / 2.0 if mode == "weighted" else torch.ones(len(b))
+        loss = ((p - y).abs().sum(-1) * w).sum() / w.sum()
         opt.zero_grad()
         loss.backward()
         opt.step()
