@@ -3,11 +3,12 @@
     python bench/results/2026-12-22/velocity-tracking/tracking.py \
         bench/results/2026-12-21/motion-config-seed0.ckpt OUT.json
 
-Predicts val with the checkpoint. Each detection (score >= 0.3) is associated to the previous key
+Predicts val with the checkpoint. Each detection (score >= 0.2) is associated to the previous key
 frame's detections (score >= 0.2, same class), greedily by score, after moving it back by its
 velocity head's estimate (CenterPoint's association), within ``gate`` m, in the global frame. The
 chain of up to ``frames`` associated detections gives a least-squares velocity (m/s, current ego
-frame); detections with a shorter chain than ``min_chain`` keep the head's. The errors are
+frame); detections with a shorter chain than ``min_chain`` keep the head's (``tracked_share``: the
+share of the detections scoring >= 0.3, the ones the errors are read on, that have such a chain). The errors are
 bench/velocity.py's (each annotated agent within 30 m matched to its nearest detection within 2 m;
 v = next annotation's displacement / 0.5 s), by speed bin. Two references: ``oracle-association``
 (the chain built from the annotations' instance tokens: each annotation's nearest detection in each
