@@ -17,12 +17,9 @@ eval split; ``--out`` writes ``{"curve": {split: [[budget, L2, fitted L2], ..]},
 from __future__ import annotations
 
 import argparse
-import os
 
 import numpy as np
 import pandas as pd
-
-KEYS = ["strategy", "budget", "seed", "eval_split", "evaluation", "metric"]
 
 
 def non_increasing(y: np.ndarray) -> np.ndarray:
@@ -56,13 +53,12 @@ def equivalent_budget(budgets: np.ndarray, l2: np.ndarray, value: float) -> floa
 
 def pooled(folders) -> pd.DataFrame:
     """The folders' results.parquet rows, duplicates (same keys) dropped after checking they agree."""
-    parts = []
-    for d in folders:
-        path = os.path.join(d, "results.parquet")
-        if not os.path.exists(path):
-            raise SystemExit(f"label_efficiency: {path}: file not found")
-        parts.append(pd.read_parquet(path))
-    rows = pd.concat(parts, ignore_index=True)
+    from curation.benchmark import KEYS, read_results
+    from curation.errors import ActiveADError
+    try:
+        rows = read_results(folders)
+    except ActiveADError as e:
+        raise SystemExit(f"label_efficiency: {e}") from None
     rows["budget"] = rows.budget.astype(float).round(6)
     spread = rows.groupby(KEYS).value.agg(lambda v: float(np.nanmax(v) - np.nanmin(v)) if v.notna().any() else 0.0)
     if (spread > 1e-12).any():

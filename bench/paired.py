@@ -15,7 +15,6 @@ L2 avg over the 100 % planner's. Rows of several folders are pooled (their seeds
 from __future__ import annotations
 
 import argparse
-import os
 
 import pandas as pd
 
@@ -54,16 +53,10 @@ def main(argv=None) -> None:
     ap.add_argument("--budgets", default="0.2,0.3")
     ap.add_argument("--splits", default="val,test")
     args = ap.parse_args(argv)
-    from curation.benchmark import parse_fractions
+    from curation.benchmark import KEYS, parse_fractions, read_results
     from curation.errors import ActiveADError
-    parts = []
-    for d in args.folders:
-        path = os.path.join(d, "results.parquet")
-        if not os.path.exists(path):
-            raise ActiveADError(f"{path}: file not found")
-        parts.append(pd.read_parquet(path))
-    results = pd.concat(parts, ignore_index=True)
-    dup = results.duplicated(["strategy", "budget", "seed", "eval_split", "evaluation", "metric"])
+    results = read_results(args.folders)
+    dup = results.duplicated(KEYS)
     if dup.any():
         x = results[dup].iloc[0]
         raise ActiveADError(f"{', '.join(args.folders)}: seed {x.seed} of '{x.strategy}' at {x.budget} is in more "

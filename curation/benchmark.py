@@ -37,6 +37,8 @@ PLUS_ABLATIONS = ("plus-no-criteria", "plus-no-bins", "plus-ed-quotas", "plus-sc
 TABLE3 = ("ego-diversity", "ed+de", "ed+de+sc", "ra+de+sc+au", "activead", "activead-plus") + PLUS_ABLATIONS
 ABLATIONS = ("ed+de", "ed+de+sc", "ra+de+sc+au")
 COLUMNS = ["strategy", "budget", "seed", "eval_split", "evaluation", "metric", "value"]
+KEYS = COLUMNS[:-1]                 # what identifies a result row: everything but its value
+RESULTS_FILE = "results.parquet"    # a benchmark folder's rows
 #: metric kernels of every row (curation.metrics.METRICS); the first is the headline
 EVALUATIONS = ("vad", "geometric")
 #: the evaluation of the detection and motion rows (curation.metrics_perception.perception_summary)
@@ -76,6 +78,18 @@ PRESETS = {
     "paper": Preset(budgets=(0.1, 0.2, 0.3), seeds=(0, 1, 2), planner_params={"epochs": 12},
                     strategies=TABLE2 + ABLATIONS + PLUS_ABLATIONS, gammas=()),
 }
+
+
+def read_results(folders) -> pd.DataFrame:
+    """The RESULTS_FILE rows of benchmark folders, concatenated in order (duplicates kept); a folder
+    without the file is a one-line ActiveADError naming the path."""
+    parts = []
+    for d in folders:
+        path = os.path.join(d, RESULTS_FILE)
+        if not os.path.exists(path):
+            raise ActiveADError(f"{path}: file not found")
+        parts.append(pd.read_parquet(path))
+    return pd.concat(parts, ignore_index=True)
 
 
 def parse_fractions(text: str, what: str = "--budgets") -> tuple[float, ...]:
@@ -201,7 +215,7 @@ class Benchmark:
         self.out, self.preset, self.make_planner = os.path.abspath(out_dir), preset, planner_factory
         self.sensor_inputs, self.progress, self.log = sensor_inputs, progress, log
         self.cache = os.path.join(self.out, "cache")
-        self.results_path = os.path.join(self.out, "results.parquet")
+        self.results_path = os.path.join(self.out, RESULTS_FILE)
         self.extra_path = os.path.join(self.out, "extra.json")
         os.makedirs(self.out, exist_ok=True)
         self.rows = pd.read_parquet(self.results_path) if os.path.exists(self.results_path) else \
@@ -229,8 +243,7 @@ class Benchmark:
         df["budget"] = df["budget"].astype(float)
         df["seed"] = df["seed"].astype(np.int64)
         df["value"] = df["value"].astype(float)
-        df = df[COLUMNS].sort_values(["strategy", "budget", "seed", "eval_split", "evaluation", "metric"],
-                                     kind="stable").reset_index(drop=True)
+        df = df[COLUMNS].sort_values(KEYS, kind="stable").reset_index(drop=True)
         buf = io.BytesIO()
         df.to_parquet(buf, index=False)
         atomic_write_bytes(self.results_path, buf.getvalue())

@@ -38,3 +38,8 @@ def test_ratio_paired_difference_and_two_sigma_by_hand(tmp_path, capsys):
         _paired().main([str(tmp_path / "a"), str(tmp_path / "b"), "--strategies", "x"])
     _paired().main([str(tmp_path / "a"), "--strategies", "x", "--budgets", "0.2", "--splits", "val"])
     assert "val, against random" in capsys.readouterr().out
+
+
+def test_a_folder_without_results_is_one_line_naming_the_file(tmp_path):
+    with pytest.raises(ActiveADError, match=r"nowhere/results\.parquet: file not found$"):
+        _paired().main([str(tmp_path / "nowhere"), "--strategies", "x"])
