@@ -67,18 +67,23 @@ def agent_features(labels, lrows: np.ndarray, n: int) -> tuple[np.ndarray, np.nd
     return A, M
 
 
+def nearest_detections(outputs, i: int, n: int, score_min: float = 0.3) -> np.ndarray:
+    """Indices into ``outputs``' agents of frame ``i``'s detections scoring >= ``score_min``, the
+    ``n`` nearest to the ego (by centre distance; ties in output order)."""
+    s, e = outputs.agent_offsets[i], outputs.agent_offsets[i + 1]
+    idx = s + np.flatnonzero(outputs.agent_score[s:e] >= score_min)
+    xy = outputs.agent_xy[idx]
+    return idx[np.argsort(np.hypot(xy[:, 0], xy[:, 1]), kind="stable")[:n]]
+
+
 def detection_features(outputs, n: int, score_min: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
     """A planner's detections (PlannerOutputs, frames in the pool's order) -> the layout of
     :func:`agent_features`: centre, class, and velocity / future from the most likely mode."""
     F = outputs.n_frames
     A = np.zeros((F, n, AGENT_DIM), np.float32)
     M = np.zeros((F, n), bool)
-    off = outputs.agent_offsets
     for i in range(F):
-        s, e = off[i], off[i + 1]
-        idx = s + np.flatnonzero(outputs.agent_score[s:e] >= score_min)
-        xy = outputs.agent_xy[idx]
-        a = idx[np.argsort(np.hypot(xy[:, 0], xy[:, 1]), kind="stable")[:n]]
+        a = nearest_detections(outputs, i, n, score_min)
         k = len(a)
         best = outputs.agent_mode_prob[a].argmax(-1)
         fut = outputs.agent_traj[a, best] - outputs.agent_xy[a][:, None]              # (k, 6, 2)

@@ -67,11 +67,8 @@ def data(pool, oracle, out, split: str) -> dict:
     past = past_velocity(pool, labels, d["rows"], lrows)
     d["dA"], d["dM"] = H.detection_features(out, N)
     gA, qA = d["dA"].copy(), d["dA"].copy()
-    off = out.agent_offsets
     for i in range(out.n_frames):
-        s, e = off[i], off[i + 1]
-        idx = s + np.flatnonzero(out.agent_score[s:e] >= 0.3)      # detection_features' choice
-        a = idx[np.argsort(np.hypot(out.agent_xy[idx, 0], out.agent_xy[idx, 1]), kind="stable")[:N]]
+        a = H.nearest_detections(out, i, N)                          # detection_features' choice
         ls, le = labels.offsets[lrows[i]], labels.offsets[lrows[i] + 1]
         gv = np.zeros((len(a), 2), np.float32)
         pv = np.zeros((len(a), 2), np.float32)

@@ -112,10 +112,8 @@ def plan_heads(pool, oracle, outs: dict, vel: dict, out_path: str) -> None:
     for s, out in outs.items():
         d = detgt.data(pool, oracle, out, s)
         pA = d["dA"].copy()
-        off = out.agent_offsets
         for i in range(out.n_frames):
-            idx = off[i] + np.flatnonzero(out.agent_score[off[i]:off[i + 1]] >= 0.3)   # detection_features' choice
-            a = idx[np.argsort(np.hypot(out.agent_xy[idx, 0], out.agent_xy[idx, 1]), kind="stable")[:detgt.N]]
+            a = H.nearest_detections(out, i, detgt.N)                # detection_features' choice
             pA[i, :len(a), H.VELOCITY] = vel[s][a] / 10.0
         d["pA"] = pA
         sets[s] = d
