@@ -41,10 +41,11 @@ VARIANTS = {
     "agent-bev-nolabels": ("agent-bev", {"labels": False}),
     "lidar-bev-nolabels": ("lidar-bev", {"labels": False}),
     "lidar-bev-free": ("lidar-bev", {"plan_unlabeled": True}),
+    "lidar-bev-prior": ("lidar-bev-prior", {}),
     "motion-bev": ("motion-bev", {}),
     "motion-bev-nolabels": ("motion-bev", {"labels": False}),
 }
-LEARNED_EPOCHS = ("lidar-bev", "agent-bev", "motion-bev")    # the planners --epochs applies to
+LEARNED_EPOCHS = ("lidar-bev", "lidar-bev-prior", "agent-bev", "motion-bev")    # the planners --epochs applies to
 METRICS = [f"{m}_{h}" for m in ("L2", "col") for h in ("1s", "2s", "3s", "avg")]
 
 
@@ -85,8 +86,10 @@ def metric_row(res: dict) -> dict:
     return row
 
 
-def run_one(pool, name: str, budget: float, seed: int, splits: list[str], args, extra: dict | None = None):
-    """Train one variant and evaluate it: (list of rows, fitted)."""
+def run_one(pool, name: str, budget: float, seed: int, splits: list[str], args, extra: dict | None = None,
+            ids: list[str] | None = None):
+    """Train one variant and evaluate it: (list of rows, fitted). ``ids``: the labeled train clips
+    (default :func:`train_ids` with the row's seed)."""
     from curation.metrics import evaluate
     from curation.oracle import Oracle
     from curation.planner import get_planner
@@ -101,7 +104,7 @@ def run_one(pool, name: str, budget: float, seed: int, splits: list[str], args, 
         params["device"] = args.device
     planner = get_planner(reg, **params)
     train = pool.split("train")
-    ids = train_ids(train, budget, seed)
+    ids = train_ids(train, budget, seed) if ids is None else list(ids)
     oracle = Oracle(pool)
     t0 = time.perf_counter()
     fit_kw = {"progress": True} if reg != "constant-velocity" else {}

@@ -7,7 +7,9 @@ of the recorded command (VAD's convention), and with ``velocity`` L1 on each age
 next key frame's displacement / 0.5 s, m/s); with ``labels=False`` only the plan loss (nothing is
 revealed). With ``plan_unlabeled=True`` the plan loss also reads every unlabeled clip of the pool
 given to ``fit`` that shares a split with the labeled ones: a recorded ego trajectory costs no
-annotation, so only the perception losses are limited to the labeled clips (DESIGN.md §5). AdamW, cosine schedule over max(epochs × batches, min_steps) optimiser steps, lr 2e-3,
+annotation, so only the perception losses are limited to the labeled clips (DESIGN.md §5). With
+``ego_prior=True`` the plan head's ego branch is first fitted as the ego-status MLP and frozen
+(:func:`fit_ego_prior`; ``lidar-bev-prior``). AdamW, cosine schedule over max(epochs × batches, min_steps) optimiser steps, lr 2e-3,
 weight decay 0.01. ``device`` auto | cpu | cuda (auto: CUDA when present); checkpoints hold CPU
 tensors and no device.
 """
@@ -70,6 +72,7 @@ class LidarBEVConfig:
     vel_weight: float = 0.2        # the velocity loss's weight
     agent_plan: int = 0            # > 0: the plan head also reads this many top detections (centre, class, score, velocity)
     plan_score: float = 0.3        # ... those scoring at least this
+    ego_prior: bool = False        # True: the ego branch is fitted first as the ego-status MLP, then frozen
     device: str = "auto"           # auto | cpu | cuda (run time only; not saved in checkpoints)
 
     #: what a checkpoint's config may hold (curation.planner.checked_config), inclusive
@@ -325,6 +328,18 @@ def train_net(net: BEVNet, cfg: LidarBEVConfig, bev: torch.Tensor, tg: dict[str,
     return history
 
 
+def fit_ego_prior(net: BEVNet, tg: dict[str, torch.Tensor], seed: int, device: str) -> None:
+    """``ego_prior`` (DESIGN.md §5): fit ``net.ego_plan`` on the training frames' ego states and
+    recorded trajectories with the ego-status MLP's own recipe (:func:`model.reference.fit_ego_net`,
+    300 epochs of every frame), load it and freeze it, so that the BEV branch learns only a residual
+    on a converged ego plan. ``tg``: the training tensors (ego (F, 6), ego_fut (F, 6, 2) m,
+    ego_mask (F, 6), cmd (F,)); the same layer sizes as the ego-status MLP's."""
+    from model.reference import EgoMLPConfig, fit_ego_net
+    prior = fit_ego_net(tg["ego"], tg["ego_fut"], tg["ego_mask"], tg["cmd"], EgoMLPConfig(device=device), seed)
+    net.ego_plan.load_state_dict(prior.net.state_dict())
+    net.ego_plan.requires_grad_(False)
+
+
 class LidarBEVPlanner:
     """The built-in LiDAR planner; parameters only in ``__init__`` (see :class:`LidarBEVConfig`)."""
 
@@ -381,6 +396,8 @@ class LidarBEVPlanner:
         tg["ego_mask"] = torch.from_numpy(pool.ego_fut_mask[rows].astype(np.float32))
         frame_idx = pool.frames["frame_idx"].to_numpy()[rows]
         net = self.make_net(cfg).to(memory_format=torch.channels_last)
+        if cfg.ego_prior:
+            fit_ego_prior(net, tg, seed, cfg.device)
         history = train_net(net, cfg, bev, tg, frame_idx, seed, self.loss_fn(cfg, net), progress)
         return self.fitted_cls(cfg, net, history)
 
@@ -416,3 +433,22 @@ class LidarBEVFreePlanner(LidarBEVPlanner):
     name = "lidar-bev-free"
     config_cls = LidarBEVFreeConfig
     fitted_cls = FittedLidarBEVFree
+
+
+@dataclass
+class LidarBEVPriorConfig(LidarBEVConfig):
+    ego_prior: bool = True         # the ego branch fitted first as the ego-status MLP, then frozen
+
+
+class FittedLidarBEVPrior(FittedLidarBEV):
+    name = "lidar-bev-prior"
+
+
+class LidarBEVPriorPlanner(LidarBEVPlanner):
+    """lidar-bev with ``ego_prior`` on (DESIGN.md §5): the plan head's ego branch is the ego-status
+    MLP fitted to convergence on the labeled clips, frozen, and the BEV branch learns the residual.
+    Registered as ``lidar-bev-prior`` so that ``loop``, ``curate`` and ``bench`` can name it."""
+
+    name = "lidar-bev-prior"
+    config_cls = LidarBEVPriorConfig
+    fitted_cls = FittedLidarBEVPrior

@@ -114,6 +114,39 @@ class FittedEgoMLP:
         save_checkpoint(path, self.name, saved_config(self.config), self.net.state_dict())
 
 
+def fit_ego_net(x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor, cmd: torch.Tensor, cfg: EgoMLPConfig,
+                seed: int, progress: bool = False) -> _MLP:
+    """The ego-status MLP's training: x (F, 6) ego state (:func:`ego_state`), y (F, 6, 2) m recorded
+    future, mask (F, 6), cmd (F,) recorded command index; L1 on the recorded command's plan, AdamW,
+    cosine over ``cfg.epochs`` epochs of ``cfg.batch_size`` frames. The net is initialised from
+    ``torch.manual_seed(seed)`` inside a forked RNG and the batches drawn from a generator seeded
+    ``seed``, so the caller's RNG state neither matters nor changes. Returns the net on ``cfg.device``."""
+    device = resolve_device(cfg.device)
+    x, y, mask, cmd = (t.to(device) for t in (x, y, mask, cmd))
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(seed))
+        net = _MLP(cfg.hidden).to(device)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(cfg.epochs, 1))
+    g = torch.Generator().manual_seed(int(seed))
+    n = len(x)
+    bar = tqdm(range(cfg.epochs), desc="train", unit="epoch", disable=not progress)
+    for _ in bar:
+        perm = torch.randperm(n, generator=g).to(device)
+        for s in range(0, n, cfg.batch_size):
+            b = perm[s:s + cfg.batch_size]
+            pred = net(x[b])[torch.arange(len(b), device=device), cmd[b]]
+            loss = ((pred - y[b]).abs().sum(-1) * mask[b]).sum() / mask[b].sum().clamp(min=1)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        sched.step()
+        if progress and n:
+            bar.set_postfix(loss=f"{float(loss):.3f}")
+    bar.close()
+    return net
+
+
 class EgoMLP:
     """Speed, acceleration, yaw rate and command -> a plan per command (L1 on the recorded command's)."""
 
@@ -130,31 +163,10 @@ class EgoMLP:
             progress: bool = False) -> FittedEgoMLP:
         cfg = self.config if epochs is None else EgoMLPConfig(**{**asdict(self.config), "epochs": int(epochs)})
         seed_everything(seed)
-        device = resolve_device(cfg.device)
         rows = pool.frame_rows(list(labeled_ids))
-        x = torch.from_numpy(ego_state(pool, rows)).to(device)
-        y = torch.from_numpy(pool.ego_fut[rows].astype(np.float32)).to(device)
-        m = torch.from_numpy(pool.ego_fut_mask[rows].astype(np.float32)).to(device)
-        cmd = torch.from_numpy(pool.command_index[rows].astype(np.int64)).to(device)
-        net = _MLP(cfg.hidden).to(device)
-        opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(cfg.epochs, 1))
-        g = torch.Generator().manual_seed(int(seed))
-        n = len(rows)
-        bar = tqdm(range(cfg.epochs), desc="train", unit="epoch", disable=not progress)
-        for _ in bar:
-            perm = torch.randperm(n, generator=g).to(device)
-            for s in range(0, n, cfg.batch_size):
-                b = perm[s:s + cfg.batch_size]
-                pred = net(x[b])[torch.arange(len(b), device=device), cmd[b]]
-                loss = ((pred - y[b]).abs().sum(-1) * m[b]).sum() / m[b].sum().clamp(min=1)
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-            sched.step()
-            if progress and n:
-                bar.set_postfix(loss=f"{float(loss):.3f}")
-        bar.close()
+        net = fit_ego_net(torch.from_numpy(ego_state(pool, rows)), torch.from_numpy(pool.ego_fut[rows].astype(np.float32)),
+                          torch.from_numpy(pool.ego_fut_mask[rows].astype(np.float32)),
+                          torch.from_numpy(pool.command_index[rows].astype(np.int64)), cfg, seed, progress)
         return FittedEgoMLP(cfg, net)
 
     def load(self, path: str) -> FittedEgoMLP:

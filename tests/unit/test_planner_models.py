@@ -13,10 +13,35 @@ from tests.builder import clip_of as _clip
 
 
 def test_registry_names():
-    for name in ("lidar-bev", "lidar-bev-free", "agent-bev", "motion-bev", "constant-velocity", "ego-mlp"):
+    for name in ("lidar-bev", "lidar-bev-free", "lidar-bev-prior", "agent-bev", "motion-bev", "constant-velocity", "ego-mlp"):
         p = get_planner(name)
         assert isinstance(p, Planner) and p.name == name
     assert get_planner("lidar-bev-free").config.plan_unlabeled and not get_planner("lidar-bev").config.plan_unlabeled
+    assert get_planner("lidar-bev-prior").config.ego_prior and not get_planner("lidar-bev").config.ego_prior
+
+
+def test_ego_prior_is_the_ego_mlp_fitted_on_the_same_frames_and_stays_frozen(pool, tmp_path):
+    """``ego_prior``: the ego branch is the ego-status MLP fitted on the labeled frames (the same
+    weights, bit for bit), training leaves it as it was, the BEV branch still trains, and the
+    checkpoint reloads to the same plans."""
+    train = [_clip(pool, n) for n in ("scene-0001", "scene-0002", "scene-0004")]
+    mlp = get_planner("ego-mlp").fit(pool, train, Oracle(pool), seed=5).net.net.state_dict()
+    a = get_planner("lidar-bev-prior", epochs=2).fit(pool, train, Oracle(pool), seed=5)
+    ego = a.net.ego_plan.state_dict()
+    assert set(ego) == set(mlp)
+    for k in mlp:
+        assert torch.equal(ego[k], mlp[k]), k
+    b = LidarBEVPlanner(epochs=2).fit(pool, train, Oracle(pool), seed=5)      # same seed, no prior
+    assert not torch.equal(b.net.ego_plan.state_dict()["4.weight"], mlp["4.weight"])
+    assert float(a.net.plan[-1].weight.detach().abs().sum()) > 0                       # the BEV branch trained
+    clips = [_clip(pool, "scene-0003")]
+    path = str(tmp_path / "prior.pt")
+    a.save(path)
+    np.testing.assert_array_equal(get_planner("lidar-bev-prior").load(path).predict(pool, clips).ego_plan,
+                                  a.predict(pool, clips).ego_plan)
+    c = get_planner("lidar-bev-prior", epochs=2).fit(pool, train, Oracle(pool), seed=5)
+    for k, v in a.net.state_dict().items():
+        assert torch.equal(v, c.net.state_dict()[k]), k
 
 
 def test_lidar_bev_contract_seed_and_checkpoint(pool, tmp_path):

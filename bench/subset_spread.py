@@ -1,0 +1,183 @@
+"""How much can the choice of a subset move the planner? Random subsets of one size, each trained
+with several seeds, split the seed-to-seed spread of a random round into the subset's part and the
+training's part, and ask whether a subset that plans well on val also plans well on test.
+
+    .venv/bin/python bench/subset_spread.py --out S.json --budget 0.3 --subsets 1000-1011 --seeds 0,1
+    .venv/bin/python bench/subset_spread.py --out S.json --summary        # the figures, from the JSON
+
+Each (subset seed, training seed) trains the planner (``--planner``, default lidar-bev at
+``--epochs 12``, the selection benchmark's rounds) on ``random_selection(train, round(b · n),
+seed=subset seed)`` with fit seed = training seed, and evaluates it on val and test with VAD's
+metric. The JSON ``{"rows": [{"subset_seed", "seed", "budget", "eval_split", "L2_avg", "col_avg",
+...}]}`` is rewritten atomically after every training; rows already in it are skipped (resume, or
+run two processes on disjoint ``--subsets`` into two files and pass both to ``--summary``).
+
+The summary, per split and metric (L2 avg m, collision avg %), over S subsets × R seeds:
+- ``train_sd``: the pooled within-subset std (the training's noise, same clips, other seed);
+- ``subset_sd``: sqrt(max(var(subset means) − train_sd² / R, 0)), the std a subset's own choice
+  adds (a one-way random-effects estimate);
+- ``subset_sd_hi``: a one-sided 95 % upper confidence limit of ``subset_sd`` (the balanced one-way
+  ANOVA's: θ = σ²_subset / σ²_train ≤ (F_obs / F_0.05(S−1, S(R−1)) − 1) / R, times the within
+  mean square; the F quantile from 200,000 seeded draws), assuming normal errors;
+- ``r_val_test``: Pearson's r across subsets between their val and test means, and
+  ``r_within``: the same between the runs' deviations from their subset's mean (the training's
+  noise alone). A high ``r_within`` says a run that is good on val is good on test whatever its
+  clips: a better-trained model, which a high ``r_val_test`` can then be made of;
+- ``best_on_val``: the subset with the lowest val mean, and its test mean / the mean over subsets:
+  what picking the best of S random subsets with hindsight on val buys on test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import planner as pb  # noqa: E402  (bench/planner.py: run_one, read_results, write_results)
+
+METRICS = ("L2_avg", "col_avg")
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'1000-1003,7' -> [1000, 1001, 1002, 1003, 7]."""
+    out = []
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        lo, _, hi = part.partition("-")
+        out += list(range(int(lo), int(hi) + 1)) if hi else [int(lo)]
+    return out
+
+
+def spread(rows: list[dict], split: str, metric: str) -> dict:
+    """The variance split of one split's metric over the rows' subsets × seeds (see the docstring)."""
+    by = {}
+    for r in rows:
+        if r["eval_split"] == split:
+            by.setdefault(r["subset_seed"], {})[r["seed"]] = float(r[metric])
+    seeds = sorted(set.intersection(*(set(v) for v in by.values()))) if by else []
+    subsets = sorted(by)
+    if len(subsets) < 2 or not seeds:
+        raise SystemExit(f"subset_spread: {split} {metric}: need >= 2 subsets with a common seed, have {len(subsets)}")
+    x = np.array([[by[s][k] for k in seeds] for s in subsets])        # (S, R)
+    return {"subsets": len(subsets), "seeds": seeds, "mean": float(x.mean()), **components(x),
+            "subset_sd_hi": upper_subset_sd(x),
+            "means_sd": float(x.mean(1).std(ddof=1)), "by_subset": dict(zip(subsets, x.mean(1).tolist(), strict=True)),
+            "dev": (x - x.mean(1, keepdims=True)).ravel().tolist()}
+
+
+def upper_subset_sd(x: np.ndarray, alpha: float = 0.05) -> float:
+    """(S, R) runs, R >= 2 -> the one-sided (1 - alpha) upper confidence limit of the subset std."""
+    S, R = x.shape
+    if R < 2:
+        return float("nan")
+    ms_w = float(x.var(1, ddof=1).mean())
+    ms_b = R * float(x.mean(1).var(ddof=1))
+    f_lo = float(np.quantile(np.random.default_rng(0).f(S - 1, S * (R - 1), 200_000), alpha))
+    theta = max((ms_b / max(ms_w, 1e-300) / f_lo - 1.0) / R, 0.0)
+    return float(np.sqrt(theta * ms_w))
+
+
+def components(x: np.ndarray) -> dict:
+    """(S, R) runs -> the one-way random-effects split: train_sd (pooled within-subset std) and
+    subset_sd (sqrt of var(subset means) - train_sd² / R, floored at 0)."""
+    R = x.shape[1]
+    train_var = float(x.var(1, ddof=1).mean()) if R > 1 else 0.0
+    subset_var = float(x.mean(1).var(ddof=1)) - train_var / R
+    return {"train_sd": float(np.sqrt(train_var)), "subset_sd": float(np.sqrt(max(subset_var, 0.0)))}
+
+
+def summary(rows: list[dict]) -> dict:
+    out = {}
+    for budget in sorted({float(r["budget"]) for r in rows}):
+        rb = [r for r in rows if float(r["budget"]) == budget]
+        for metric in METRICS:
+            v, t = spread(rb, "val", metric), spread(rb, "test", metric)
+            common = sorted(set(v["by_subset"]) & set(t["by_subset"]))
+            a = np.array([v["by_subset"][s] for s in common])
+            b = np.array([t["by_subset"][s] for s in common])
+            best = common[int(np.argmin(a))]
+            keys = ("subsets", "seeds", "mean", "train_sd", "subset_sd", "subset_sd_hi", "means_sd")
+            out[f"{budget:g}/{metric}"] = {
+                "val": {k: v[k] for k in keys}, "test": {k: t[k] for k in keys},
+                "r_val_test": float(np.corrcoef(a, b)[0, 1]),
+                "r_within": float(np.corrcoef(v["dev"], t["dev"])[0, 1]) if len(v["dev"]) == len(t["dev"]) else None,
+                "best_on_val": {"subset_seed": best, "val_ratio": v["by_subset"][best] / v["mean"],
+                                "test_ratio": t["by_subset"][best] / t["mean"]},
+                "best_on_test_ratio": float(b.min() / t["mean"]),
+            }
+    return out
+
+
+def print_summary(s: dict) -> None:
+    for key, d in s.items():
+        budget, metric = key.split("/")
+        print(f"budget {budget}, {metric} ({d['val']['subsets']} subsets x seeds {d['val']['seeds']}):")
+        for sp in ("val", "test"):
+            x = d[sp]
+            print(f"  {sp:<4} mean {x['mean']:.4f}  train sd {x['train_sd']:.4f} ({x['train_sd'] / x['mean']:.1%})"
+                  f"  subset sd {x['subset_sd']:.4f} ({x['subset_sd'] / x['mean']:.1%}; 95 % upper limit"
+                  f" {x['subset_sd_hi']:.4f}, {x['subset_sd_hi'] / x['mean']:.1%})  sd of subset means {x['means_sd']:.4f}")
+        b = d["best_on_val"]
+        print(f"  r(val, test): subset means {d['r_val_test']:+.2f}, runs about their subset's mean {d['r_within']:+.2f}; best on val (subset {b['subset_seed']}):"
+              f" val {b['val_ratio']:.3f}x, test {b['test_ratio']:.3f}x the mean; best on test {d['best_on_test_ratio']:.3f}x")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", required=True, help="results JSON (read first: rows in it are skipped)")
+    ap.add_argument("--also", default="", help="more result JSONs for --summary, comma-separated")
+    ap.add_argument("--summary", action="store_true", help="print the figures from --out (and --also) and exit")
+    ap.add_argument("--summary-out", help="with --summary: also write the figures to this JSON")
+    ap.add_argument("--planner", default="lidar-bev", choices=tuple(pb.VARIANTS))
+    ap.add_argument("--budget", type=float, default=0.3, help="fraction of the train split")
+    ap.add_argument("--subsets", default="1000-1011", help="subset seeds: '1000-1011' or '1,2,5'")
+    ap.add_argument("--seeds", default="0,1", help="training seeds per subset")
+    ap.add_argument("--epochs", type=int, default=12, help="learned planners' epochs (the selection benchmark's 12)")
+    ap.add_argument("--min-steps", type=int)
+    ap.add_argument("--device", choices=("auto", "cpu", "cuda"))
+    ap.add_argument("--dataroot")
+    ap.add_argument("--version")
+    args = ap.parse_args()
+    if args.summary:
+        rows = [r for p in [args.out, *[x for x in args.also.split(",") if x]] for r in pb.read_results(p)["rows"]]
+        s = summary(rows)
+        print_summary(s)
+        if args.summary_out:
+            pb.write_results(args.summary_out, s)
+        return
+    if not 0 < args.budget < 1:
+        raise SystemExit(f"subset_spread: --budget must be in (0, 1), got {args.budget}")
+
+    from curation.loop import budgets
+    from curation.pool import load_pool
+    from curation.select.diversity import random_selection
+    from model.common import set_threads
+
+    pool = load_pool(args.dataroot, args.version)
+    train = pool.split("train")
+    n = budgets(len(train), [args.budget])[0]
+    print(f"pool {pool.source.dataroot}: {n} of {len(train)} train clips per subset; {set_threads()} thread(s)", flush=True)
+    data = pb.read_results(args.out)
+    have = {(r["subset_seed"], r["seed"], float(r["budget"]), r["eval_split"]) for r in data["rows"]}
+    for sub in parse_seeds(args.subsets):
+        ids = random_selection(train, n, seed=sub).ids
+        for seed in parse_seeds(args.seeds):
+            if all((sub, seed, args.budget, sp) in have for sp in ("val", "test")):
+                continue
+            rows, _ = pb.run_one(pool, args.planner, args.budget, seed, ["val", "test"], args, ids=ids)
+            rows = [{**r, "subset_seed": sub} for r in rows]
+            data["rows"] = [r for r in data["rows"]
+                            if (r["subset_seed"], r["seed"], float(r["budget"])) != (sub, seed, args.budget)] + rows
+            have |= {(sub, seed, args.budget, r["eval_split"]) for r in rows}
+            pb.write_results(args.out, data)
+            print(f"subset {sub} seed {seed}: {rows[0]['train_s']:.0f} s; " + ", ".join(
+                f"{r['eval_split']} L2 {r['L2_avg']:.4f} m col {r['col_avg']:.3f} %" for r in rows), flush=True)
+
+
+if __name__ == "__main__":
+    from curation.errors import run_script
+    run_script(main, "bench/subset_spread.py")
