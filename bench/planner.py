@@ -6,9 +6,11 @@
     .venv/bin/python bench/planner.py --builder --out /tmp/p.json --epochs 1                # tests/builder.py's pool
 
 Planners (``--planners``): constant-velocity, ego-mlp, lidar-bev, agent-bev, motion-bev, and
-lidar-bev-nolabels / agent-bev-nolabels / motion-bev-nolabels (trained with the plan loss only, ``labels: false``: no boxes or agent futures
+lidar-bev-nolabels / lidar-bev-prior-nolabels / agent-bev-nolabels / motion-bev-nolabels (trained with the plan loss only, ``labels: false``: no boxes or agent futures
 revealed), and lidar-bev-free (``plan_unlabeled: true``: the plan loss also on the unlabeled train
-clips, whose recorded trajectories cost nothing; boxes only for the budget's clips).
+clips, whose recorded trajectories cost nothing; boxes only for the budget's clips), and
+lidar-bev-prior (``ego_prior: true``: the plan head's ego branch fitted first as the ego-status MLP
+and frozen).
 Budgets are fractions of the train split: 1.0 is every clip, below it a random choice of
 round(b · n) clips (``random_selection`` with the row's seed). Each (planner, budget, seed) trains
 once (fit seed = seed) and is evaluated on every ``--eval-splits`` split; the JSON
@@ -42,6 +44,7 @@ VARIANTS = {
     "lidar-bev-nolabels": ("lidar-bev", {"labels": False}),
     "lidar-bev-free": ("lidar-bev", {"plan_unlabeled": True}),
     "lidar-bev-prior": ("lidar-bev-prior", {}),
+    "lidar-bev-prior-nolabels": ("lidar-bev-prior", {"labels": False}),
     "motion-bev": ("motion-bev", {}),
     "motion-bev-nolabels": ("motion-bev", {"labels": False}),
 }
