@@ -142,7 +142,7 @@ def fit_ego_net(x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor, cmd: torch
             opt.step()
         sched.step()
         if progress and n:
-            bar.set_postfix(loss=f"{float(loss):.3f}")
+            bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
     bar.close()
     return net
 
