@@ -43,12 +43,16 @@ import planner as pb  # noqa: E402  (bench/planner.py: run_one, read_results, wr
 METRICS = ("L2_avg", "col_avg")
 
 
-def parse_seeds(text: str) -> list[int]:
-    """'1000-1003,7' -> [1000, 1001, 1002, 1003, 7]."""
+def parse_seeds(text: str, flag: str = "--subsets") -> list[int]:
+    """'1000-1003,7' -> [1000, 1001, 1002, 1003, 7]; anything else is a one-line SystemExit."""
     out = []
     for part in (p.strip() for p in text.split(",") if p.strip()):
         lo, _, hi = part.partition("-")
+        if not (lo.isdigit() and (hi.isdigit() or not hi)) or (hi and int(hi) < int(lo)):
+            raise SystemExit(f"subset_spread: {flag}: {part!r} is not a seed or an increasing range like 1000-1011")
         out += list(range(int(lo), int(hi) + 1)) if hi else [int(lo)]
+    if not out:
+        raise SystemExit(f"subset_spread: {flag}: no seeds in {text!r}")
     return out
 
 
@@ -151,6 +155,7 @@ def main() -> None:
         return
     if not 0 < args.budget < 1:
         raise SystemExit(f"subset_spread: --budget must be in (0, 1), got {args.budget}")
+    subsets, seeds = parse_seeds(args.subsets, "--subsets"), parse_seeds(args.seeds, "--seeds")
 
     from curation.loop import budgets
     from curation.pool import load_pool
@@ -163,9 +168,9 @@ def main() -> None:
     print(f"pool {pool.source.dataroot}: {n} of {len(train)} train clips per subset; {set_threads()} thread(s)", flush=True)
     data = pb.read_results(args.out)
     have = {(r["subset_seed"], r["seed"], float(r["budget"]), r["eval_split"]) for r in data["rows"]}
-    for sub in parse_seeds(args.subsets):
+    for sub in subsets:
         ids = random_selection(train, n, seed=sub).ids
-        for seed in parse_seeds(args.seeds):
+        for seed in seeds:
             if all((sub, seed, args.budget, sp) in have for sp in ("val", "test")):
                 continue
             rows, _ = pb.run_one(pool, args.planner, args.budget, seed, ["val", "test"], args, ids=ids)

@@ -51,3 +51,24 @@ def test_too_few_subsets_is_one_line():
     m = _mod()
     with pytest.raises(SystemExit, match="need >= 2 subsets"):
         m.summary(_rows(np.ones((1, 2)), np.ones((1, 2))))
+
+
+def test_seed_lists_and_ranges():
+    m = _mod()
+    assert m.parse_seeds("1000-1003,7") == [1000, 1001, 1002, 1003, 7]
+    for bad in ("abc", "5-2", "1-x", "-3", ""):
+        with pytest.raises(SystemExit, match="subset_spread: --seeds: "):
+            m.parse_seeds(bad, "--seeds")
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--budget", "1.5"], "--budget must be in \\(0, 1\\), got 1.5"),
+    (["--subsets", "10-x"], "--subsets: '10-x' is not a seed"),
+])
+def test_bad_flags_are_one_line_before_any_pool_is_read(monkeypatch, tmp_path, argv, message):
+    m = _mod()
+    monkeypatch.setattr(sys, "argv", ["subset_spread.py", "--out", str(tmp_path / "s.json"),
+                                      "--dataroot", str(tmp_path / "no-such-pool"), *argv])
+    with pytest.raises(SystemExit, match=message):
+        m.main()
+    assert not (tmp_path / "s.json").exists()
