@@ -146,7 +146,7 @@ def make_net(model: str):
 def train(pool, data: dict, model: str, seed: int, steps: int, batch: int = 256, lr: float = 2e-3):
     import torch
 
-    from model.common import seed_everything
+    from model.common import command_l1, seed_everything
     seed_everything(seed)
     rows = data["rows"]
     T = torch.from_numpy
@@ -161,8 +161,7 @@ def train(pool, data: dict, model: str, seed: int, steps: int, batch: int = 256,
     g = torch.Generator().manual_seed(int(seed))
     for _ in range(steps):
         b = torch.randint(0, len(rows), (batch,), generator=g)
-        p = net(ego[b], A[b], M[b])[torch.arange(batch), cmd[b]]
-        loss = ((p - y[b]).abs().sum(-1) * m[b]).sum() / m[b].sum().clamp(min=1)
+        loss = command_l1(net(ego[b], A[b], M[b]), cmd[b], y[b], m[b])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -73,13 +73,19 @@ def spread(rows: list[dict], split: str, metric: str) -> dict:
             "dev": (x - x.mean(1, keepdims=True)).ravel().tolist()}
 
 
+def mean_squares(x: np.ndarray) -> tuple[float, float]:
+    """(S, R) runs -> (the within-subset variance pooled over the subsets, 0 where R == 1; the
+    variance of the S subset means), both ddof 1."""
+    return (float(x.var(1, ddof=1).mean()) if x.shape[1] > 1 else 0.0), float(x.mean(1).var(ddof=1))
+
+
 def upper_subset_sd(x: np.ndarray, alpha: float = 0.05) -> float:
     """(S, R) runs, R >= 2 -> the one-sided (1 - alpha) upper confidence limit of the subset std."""
     S, R = x.shape
     if R < 2:
         return float("nan")
-    ms_w = float(x.var(1, ddof=1).mean())
-    ms_b = R * float(x.mean(1).var(ddof=1))
+    ms_w, means_var = mean_squares(x)
+    ms_b = R * means_var
     f_lo = float(np.quantile(np.random.default_rng(0).f(S - 1, S * (R - 1), 200_000), alpha))
     theta = max((ms_b / max(ms_w, 1e-300) / f_lo - 1.0) / R, 0.0)
     return float(np.sqrt(theta * ms_w))
@@ -89,8 +95,8 @@ def components(x: np.ndarray) -> dict:
     """(S, R) runs -> the one-way random-effects split: train_sd (pooled within-subset std) and
     subset_sd (sqrt of var(subset means) - train_sd² / R, floored at 0)."""
     R = x.shape[1]
-    train_var = float(x.var(1, ddof=1).mean()) if R > 1 else 0.0
-    subset_var = float(x.mean(1).var(ddof=1)) - train_var / R
+    train_var, means_var = mean_squares(x)
+    subset_var = means_var - train_var / R
     return {"train_sd": float(np.sqrt(train_var)), "subset_sd": float(np.sqrt(max(subset_var, 0.0)))}
 
 

@@ -83,6 +83,14 @@ def constant_velocity_plan(speed: np.ndarray) -> np.ndarray:
     return plan
 
 
+def command_l1(plans: torch.Tensor, cmd: torch.Tensor, fut: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The plan loss of every built-in planner: L1 (m) of the recorded command's plan against the
+    recorded future, over the valid steps. plans (B, C, T, 2) one plan per command, cmd (B,) the
+    recorded command index, fut (B, T, 2) m, mask (B, T) 1 where the step is recorded."""
+    plan = plans[torch.arange(cmd.shape[0], device=cmd.device), cmd]
+    return ((plan - fut).abs().sum(-1) * mask).sum() / mask.sum().clamp(min=1)
+
+
 def empty_agents(n_frames: int, k: int = 6) -> dict:
     """PlannerOutputs agent fields for frames without agents."""
     return dict(agent_offsets=np.zeros(n_frames + 1, dtype=np.int64), agent_xy=np.zeros((0, 2)),

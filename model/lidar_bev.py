@@ -33,6 +33,7 @@ from model.common import (
     STEP_S,
     CheckpointError,
     check_device,
+    command_l1,
     ego_state,
     load_checkpoint,
     outputs_for_rows,
@@ -146,10 +147,7 @@ def empty_targets(n_frames: int, cfg: LidarBEVConfig) -> dict[str, np.ndarray]:
 
 def plan_loss(out: dict, batch: dict) -> torch.Tensor:
     """L1 of the recorded command's plan against the recorded trajectory (masked steps)."""
-    B = batch["cmd"].shape[0]
-    plan = out["plan"][torch.arange(B, device=batch["cmd"].device), batch["cmd"]]
-    pm = batch["ego_mask"]
-    return ((plan - batch["ego_fut"]).abs().sum(-1) * pm).sum() / pm.sum().clamp(min=1)
+    return command_l1(out["plan"], batch["cmd"], batch["ego_fut"], batch["ego_mask"])
 
 
 def losses(out: dict, batch: dict, modes: int, agent_heads, labels: bool = True,

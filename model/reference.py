@@ -16,6 +16,7 @@ from curation.pool import Pool
 from model.common import (
     TIMES,
     check_device,
+    command_l1,
     constant_velocity_plan,
     ego_state,
     load_checkpoint,
@@ -135,8 +136,7 @@ def fit_ego_net(x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor, cmd: torch
         perm = torch.randperm(n, generator=g).to(device)
         for s in range(0, n, cfg.batch_size):
             b = perm[s:s + cfg.batch_size]
-            pred = net(x[b])[torch.arange(len(b), device=device), cmd[b]]
-            loss = ((pred - y[b]).abs().sum(-1) * mask[b]).sum() / mask[b].sum().clamp(min=1)
+            loss = command_l1(net(x[b]), cmd[b], y[b], mask[b])
             opt.zero_grad()
             loss.backward()
             opt.step()
