@@ -247,7 +247,8 @@ def bench(out: Annotated[str, typer.Option("--out", help="Benchmark folder (resu
               f"(metric kernels {', '.join(B.EVALUATIONS)}; the headline is the first) of "
               f"`{pool.source.dataroot}` ({pool.source.version}); machine: {platform.node()} "
               f"({os.cpu_count()} CPUs, {platform.processor() or platform.machine()}); wall time this call "
-              f"{time.perf_counter() - t0:.0f} s, all calls {b.extra.get('wall_s', 0):.0f} s; the tasks took "
+              f"{time.perf_counter() - t0:.0f} s with loading and this report, the runs of all calls "
+              f"{b.extra.get('wall_s', 0):.0f} s; the tasks took "
               f"{sum(b.extra.get('task_s', {}).values()) / 3600:.2f} worker-hours.")
     if missing:
         header += (f"\n\n**Partial**: {len(missing)} cells of the preset are missing (first: {missing[0]}). "
