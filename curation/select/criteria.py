@@ -106,12 +106,15 @@ def _min_distance(plan, conf, frame, agent_traj, best, n_frames):
 
 
 def _uncertainty(conf, frame, agent_xy, entropy, delta_d, n_frames):
-    """Per frame Σ exp(δd − ‖xy‖)·H over the confident agents (rows conf, frames frame, entropies)."""
+    """Per frame Σ exp(δd − ‖xy‖)·H over the confident agents (rows conf, frames frame, entropies).
+    An extreme δd overflows to inf without a warning; the manifest records such a score as null."""
     if conf.size == 0:
         return np.zeros(n_frames)
     xy = np.take(agent_xy, conf, axis=0).astype(np.float64)
     dist = np.sqrt(xy[:, 0] * xy[:, 0] + xy[:, 1] * xy[:, 1])
-    return np.bincount(frame, weights=np.exp(delta_d - dist) * entropy, minlength=n_frames)
+    with np.errstate(over="ignore"):
+        w = np.exp(delta_d - dist) * entropy
+    return np.bincount(frame, weights=w, minlength=n_frames)
 
 
 def min_agent_distance(plan: np.ndarray, offsets: np.ndarray, agent_score: np.ndarray,
