@@ -4,6 +4,7 @@
         --strategies activead-plus,plus-no-criteria,plus-reducible,plus-reducible-all
     .venv/bin/python bench/paired.py bench/results/2026-12-22/selection-reducible \
         bench/results/2026-12-22/selection-reducible-seeds345 --strategies plus-no-criteria,plus-reducible
+    .venv/bin/python bench/paired.py FOLDER [FOLDER ...] --strategies a,b --table2   # Table 2, mean ± std
 
 Per eval split (VAD's metric), budget and strategy: the seed mean and std of L2 avg (m) and
 collision avg (%) (the population std, as REPORT.md's tables); the ratio of the means to the
@@ -45,13 +46,33 @@ def paired_table(results: pd.DataFrame, strategies, baseline: str = "random", bu
     return pd.DataFrame(rows)
 
 
+def table2(results: pd.DataFrame, strategies, budgets=(0.1, 0.2, 0.3), split: str = "test",
+           evaluation: str = "vad") -> str:
+    """The README's Table 2 as markdown: per strategy and budget "L2 avg ± std / col avg ± std" (m / %,
+    mean and population std over the seeds of the pooled folders, as REPORT.md), then the 100 % planner."""
+    r = results[(results.eval_split == split) & (results.evaluation == evaluation)]
+
+    def cell(s, b):
+        x = r[(r.strategy == s) & (r.budget == b)]
+        a, c = (x[x.metric == m].value for m in METRICS)
+        return f"{a.mean():.3f} ± {a.std(ddof=0):.3f} / {c.mean():.2f} ± {c.std(ddof=0):.2f}" if len(a) else ""
+
+    lines = ["| strategy | " + " | ".join(f"{b:.0%}".replace("%", " %") for b in budgets) + " |",
+             "|---|" + "---|" * len(budgets)]
+    lines += [f"| {s} | " + " | ".join(cell(s, b) for b in budgets) + " |" for s in strategies]
+    lines.append(f"| 100 % | {cell('full', 1.0)} |" + " |" * (len(budgets) - 1))
+    return "\n".join(lines)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("folders", nargs="+", help="benchmark folders (each with results.parquet)")
     ap.add_argument("--strategies", required=True, help="comma-separated strategies")
     ap.add_argument("--baseline", default="random")
-    ap.add_argument("--budgets", default="0.2,0.3")
+    ap.add_argument("--budgets", default=None, help="default 0.2,0.3; with --table2 0.1,0.2,0.3")
     ap.add_argument("--splits", default="val,test")
+    ap.add_argument("--table2", action="store_true",
+                    help="print Table 2 (the baseline and the strategies at every budget, mean ± std) instead")
     args = ap.parse_args(argv)
     from curation.benchmark import KEYS, parse_fractions, read_results
     from curation.errors import ActiveADError
@@ -64,7 +85,12 @@ def main(argv=None) -> None:
     strategies = [s for s in args.strategies.split(",") if s.strip()]
     with pd.option_context("display.width", 200, "display.max_columns", 30):
         for split in [s for s in args.splits.split(",") if s.strip()]:
-            t = paired_table(results, strategies, args.baseline, parse_fractions(args.budgets), split)
+            if args.table2:
+                budgets = parse_fractions(args.budgets or "0.1,0.2,0.3")
+                print(f"\n{split}, {', '.join(args.folders)}: L2 avg (m) / collision avg (%), mean ± std over seeds")
+                print(table2(results, [args.baseline, *strategies], budgets, split))
+                continue
+            t = paired_table(results, strategies, args.baseline, parse_fractions(args.budgets or "0.2,0.3"), split)
             print(f"\n{split}, against {args.baseline} (paired by seed; L2 m, collision %):")
             print(t.round(4).to_string(index=False))
 

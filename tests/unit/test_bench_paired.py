@@ -43,3 +43,13 @@ def test_ratio_paired_difference_and_two_sigma_by_hand(tmp_path, capsys):
 def test_a_folder_without_results_is_one_line_naming_the_file(tmp_path):
     with pytest.raises(ActiveADError, match=r"nowhere/results\.parquet: file not found$"):
         _paired().main([str(tmp_path / "nowhere"), "--strategies", "x"])
+
+
+def test_table2_is_the_mean_and_population_std_over_the_pooled_seeds():
+    res = pd.DataFrame(_rows("random", 0.1, [1.0, 3.0], [0.5, 1.5]) + _rows("x", 0.1, [2.0, 2.0], [1.0, 1.0])
+                       + _rows("full", 1.0, [0.5, 0.5], [0.2, 0.2]))
+    lines = _paired().table2(res, ["random", "x", "absent"], budgets=(0.1,), split="val").split("\n")
+    assert lines[0] == "| strategy | 10 % |"
+    assert lines[2] == "| random | 2.000 ± 1.000 / 1.00 ± 0.50 |"            # ddof 0, as REPORT.md
+    assert lines[3] == "| x | 2.000 ± 0.000 / 1.00 ± 0.00 |"
+    assert lines[4] == "| absent |  |" and lines[5] == "| 100 % | 0.500 ± 0.000 / 0.20 ± 0.00 |"
