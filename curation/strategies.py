@@ -425,6 +425,6 @@ CURATE_DEFAULT = "plus-no-criteria"
 CURATE_DEFAULT_WHY = ("on val in bench/results/2026-12-22/paper (the whole paper preset) it is the best-ranked "
                       "strategy whose L2 is no worse than random's at 20 % and 30 % (mean ratio to random of L2 and "
                       "collision 0.947, L2 0.991 / 0.993 of random's); the three ranked above it, plus-epistemic, "
-                      "plus-ed-quotas and activead-plus, lead on collision alone and are worse than random on L2. It is on par with random, "
+                      "plus-ed-quotas and activead-plus, lead on collision alone with a val L2 above random's. It is on par with random, "
                       "not better: over seeds 0-5 (bench/results/2026-12-22/selection-reducible-seeds345) its val L2 "
                       "is 0.996 / 1.005 of random's, inside twice the seed spread")
