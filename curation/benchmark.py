@@ -49,6 +49,26 @@ GAMMAS = (0.0, 0.5, 0.8, 1.0)
 METRICS = ("L2_1s", "L2_2s", "L2_3s", "L2_avg", "col_1s", "col_2s", "col_3s", "col_avg", "colrot_avg")
 
 
+#: The distributions whose versions a benchmark call records: a reset machine that installs other
+#: versions can train the same round to other numbers (bench/results/2026-12-24/paper-prior).
+RECORDED_PACKAGES = ("activead", "torch", "numpy", "pandas", "pyarrow", "scipy", "eclipse-sumo", "libsumo", "sumolib")
+
+
+def environment(pool: Pool) -> dict:
+    """What a benchmark call ran on, beside the code: the Python version, the versions of
+    :data:`RECORDED_PACKAGES` (None where not installed) and the pool's fingerprint."""
+    import platform
+    from importlib.metadata import PackageNotFoundError, version
+
+    def _version(name):
+        try:
+            return version(name)
+        except PackageNotFoundError:
+            return None
+    return {"python": platform.python_version(), "packages": {n: _version(n) for n in RECORDED_PACKAGES},
+            "pool_fingerprint": pool.fingerprint}
+
+
 @dataclass(frozen=True)
 class Preset:
     budgets: tuple[float, ...]
@@ -70,12 +90,19 @@ class Preset:
         return self.budgets
 
 
+#: The planner of the benchmark of record (the ``paper`` and ``full`` presets), chosen on val: at the
+#: rounds' 10-30 % its val L2 is 0.89-0.95x lidar-bev's and its val collision 0.62-0.75x (random's
+#: rows of bench/results/2026-12-22/paper and 2026-12-24/paper-prior), because its ego branch is
+#: fitted to convergence at every budget (docs/DESIGN.md §5). ``quick`` keeps the Preset default,
+#: lidar-bev, a smoke run of the machinery, which the ego branch's fit would only make slower.
+RECORD_PLANNER = "lidar-bev-prior"
+
 PRESETS = {
     "quick": Preset(budgets=(0.1, 0.2, 0.3), seeds=(0,), planner_params={"epochs": 2}, max_train=120, max_val=30),
-    "full": Preset(budgets=(0.1, 0.2, 0.3, 0.4, 0.5), seeds=(0, 1, 2), planner_params={"epochs": 12},
-                   short_budgets=(0.1, 0.2, 0.3)),
+    "full": Preset(budgets=(0.1, 0.2, 0.3, 0.4, 0.5), seeds=(0, 1, 2), planner=RECORD_PLANNER,
+                   planner_params={"epochs": 12}, short_budgets=(0.1, 0.2, 0.3)),
     # Table 2's strategies, activead-plus and every ablation at 10-30 %, no γ sweep
-    "paper": Preset(budgets=(0.1, 0.2, 0.3), seeds=(0, 1, 2), planner_params={"epochs": 12},
+    "paper": Preset(budgets=(0.1, 0.2, 0.3), seeds=(0, 1, 2), planner=RECORD_PLANNER, planner_params={"epochs": 12},
                     strategies=TABLE2 + ABLATIONS + PLUS_ABLATIONS, gammas=()),
 }
 
@@ -309,12 +336,13 @@ class Benchmark:
         return self.rows
 
     def _start_clock(self) -> None:
-        """Opens this call's entry in ``extra["calls"]`` ({"started": UTC ISO time, "wall_s"}); ``_tick``
-        brings it and the total ``extra["wall_s"]`` up to date at every finished task and when the call
-        ends, also by an error or Ctrl-C (SIGKILL leaves the time up to the last finished task)."""
+        """Opens this call's entry in ``extra["calls"]`` ({"started": UTC ISO time, "wall_s",
+        "environment": :func:`environment`}); ``_tick`` brings it and the total ``extra["wall_s"]`` up
+        to date at every finished task and when the call ends, also by an error or Ctrl-C (SIGKILL
+        leaves the time up to the last finished task)."""
         import datetime
         started = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
-        self._call = {"started": started, "wall_s": 0.0}
+        self._call = {"started": started, "wall_s": 0.0, "environment": environment(self.pool)}
         self._clock = (time.perf_counter(), float(self.extra.get("wall_s", 0.0)))
         self.extra.setdefault("calls", []).append(self._call)
 

@@ -420,11 +420,12 @@ register(Strategy("plus-reducible-kcenter", variant(PlusParams, de="reducible", 
 #: ``activead curate``'s strategy when none is given, and why: chosen on val by
 #: curation.benchmark.val_default (the best of val_ranking, the mean ratio to random of L2 and
 #: collision at 20 % and 30 %, VAD's metric, 3 seeds, whose L2 is no worse than random's at both
-#: budgets); test was only reported. Re-choose it when the benchmark is re-run.
+#: budgets); test was only reported. Re-chosen on 2026-12-24 with the presets' planner, the same.
 CURATE_DEFAULT = "plus-no-criteria"
-CURATE_DEFAULT_WHY = ("on val in bench/results/2026-12-22/paper (the whole paper preset) it is the best-ranked "
-                      "strategy whose L2 is no worse than random's at 20 % and 30 % (mean ratio to random of L2 and "
-                      "collision 0.947, L2 0.991 / 0.993 of random's); the three ranked above it, plus-epistemic, "
-                      "plus-ed-quotas and activead-plus, lead on collision alone with a val L2 above random's. It is on par with random, "
-                      "not better: over seeds 0-5 (bench/results/2026-12-22/selection-reducible-seeds345) its val L2 "
-                      "is 0.996 / 1.005 of random's, inside twice the seed spread")
+CURATE_DEFAULT_WHY = ("on val in bench/results/2026-12-24/paper-prior (the whole paper preset with lidar-bev-prior, "
+                      "the presets' planner) it is the best-ranked strategy whose L2 is no worse than random's at "
+                      "20 % and 30 % (mean ratio to random of L2 and collision 1.000, L2 0.989 / 0.994 of random's; "
+                      "only random itself ranks above it), as with lidar-bev in bench/results/2026-12-22/paper "
+                      "(0.947, L2 0.991 / 0.993). It is on par with random, not better: over seeds 0-5 "
+                      "(bench/results/2026-12-22/selection-reducible-seeds345, lidar-bev) its val L2 is "
+                      "0.996 / 1.005 of random's, inside twice the seed spread")

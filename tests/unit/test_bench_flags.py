@@ -67,3 +67,4 @@ def test_paper_preset_holds_plus_and_its_ablations():
     pr = PRESETS["paper"]
     assert {"activead", "activead-plus", "random", "plus-no-criteria"} <= set(pr.strategies)
     assert pr.budgets == (0.1, 0.2, 0.3) and len(pr.seeds) == 3 and pr.eval_splits == ("val", "test")
+    assert pr.planner == PRESETS["full"].planner == "lidar-bev-prior" and PRESETS["quick"].planner == "lidar-bev"

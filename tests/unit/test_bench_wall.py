@@ -6,8 +6,9 @@ import json
 import os
 
 import pytest
+import torch
 
-from curation.benchmark import Benchmark, Preset
+from curation.benchmark import RECORDED_PACKAGES, Benchmark, Preset, sample_pool
 from model.reference import EgoMLP
 
 PRESET = Preset(budgets=(0.34,), seeds=(0,), planner="ego-mlp", planner_params={"epochs": 2},
@@ -32,6 +33,10 @@ def test_a_failed_call_keeps_the_wall_time_of_its_finished_tasks(pool, tmp_path)
     assert list(extra["task_s"]) == ["seed0/loop/random"]
     assert len(extra["calls"]) == 1 and extra["calls"][0]["wall_s"] >= extra["task_s"]["seed0/loop/random"] > 0
     assert extra["wall_s"] == extra["calls"][0]["wall_s"]
+    env = extra["calls"][0]["environment"]  # what it ran on: packages and the pool (its eval splits)
+    ran_on = sample_pool(pool, None, None, eval_splits=PRESET.eval_splits)
+    assert env["pool_fingerprint"] == ran_on.fingerprint and env["packages"]["torch"] == torch.__version__
+    assert set(env["packages"]) == set(RECORDED_PACKAGES) and env["python"].count(".") == 2
     # the resume is a second call; the total is the sum of both
     Benchmark(pool, out, PRESET, lambda: EgoMLP(epochs=2), progress=False, log=lambda *_: None).run()
     extra = json.load(open(os.path.join(out, "extra.json")))
