@@ -425,7 +425,7 @@ CURATE_DEFAULT = "plus-no-criteria"
 CURATE_DEFAULT_WHY = ("on val in bench/results/2026-12-24/paper-prior (the whole paper preset with lidar-bev-prior, "
                       "the presets' planner) it is the best-ranked strategy whose L2 is no worse than random's at "
                       "20 % and 30 % (mean ratio to random of L2 and collision 1.000, L2 0.989 / 0.994 of random's; "
-                      "only random itself ranks above it), as with lidar-bev in bench/results/2026-12-22/paper "
+                      "of the candidates, activead's variants and random, only random ranks above it), as with lidar-bev in bench/results/2026-12-22/paper "
                       "(0.947, L2 0.991 / 0.993). It is on par with random, not better: over seeds 0-5 "
                       "(bench/results/2026-12-22/selection-reducible-seeds345, lidar-bev) its val L2 is "
                       "0.996 / 1.005 of random's, inside twice the seed spread")
