@@ -8,7 +8,7 @@
 #
 # Options: --device cuda|cpu (default: cuda when `torch.cuda.is_available()`, else cpu; with cuda the
 # same training and inference also run with --device cpu for the comparison, unless --no-cpu),
-# --planner NAME (default lidar-bev, the benchmark's), --epochs N (planner default if unset), --dataroot D --version V
+# --planner NAME (default lidar-bev, the quick preset's; the paper preset's lidar-bev-prior is lidar-bev plus the ego branch's fit), --epochs N (planner default if unset), --dataroot D --version V
 # (default: the embedded default pool), --out DIR (default bench/out/gpu-<date>), --no-quick (skip
 # the quick preset), --eval-split S (passed to the quick preset; a pool without a test split needs val). Prints one line per timed step and a summary table (device, card, train s,
 # inference frames/s; train s is the wall time of `activead train`, pool loading and BEV cache
