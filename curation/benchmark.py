@@ -54,9 +54,29 @@ METRICS = ("L2_1s", "L2_2s", "L2_3s", "L2_avg", "col_1s", "col_2s", "col_3s", "c
 RECORDED_PACKAGES = ("activead", "torch", "numpy", "pandas", "pyarrow", "scipy", "eclipse-sumo", "libsumo", "sumolib")
 
 
+def tables_digest(pool: Pool) -> str | None:
+    """sha256 over the pool's table folder (``dataroot/version``): each file's name and bytes in
+    name order. The JSON tables only (poses, annotations, sample records), not the sensor files
+    (about 0.4 of the default pool's 4.2 GB, a second to read). None without such a folder."""
+    import hashlib
+    root = os.path.join(pool.source.dataroot or "", pool.source.version or "")
+    if not pool.source.dataroot or not pool.source.version or not os.path.isdir(root):
+        return None
+    h = hashlib.sha256()
+    for name in sorted(os.listdir(root)):
+        path = os.path.join(root, name)
+        if os.path.isfile(path):
+            h.update(name.encode() + b"\0")
+            with open(path, "rb") as f:
+                for chunk in iter(lambda: f.read(1 << 20), b""):
+                    h.update(chunk)
+    return h.hexdigest()
+
+
 def environment(pool: Pool) -> dict:
     """What a benchmark call ran on, beside the code: the Python version, the versions of
-    :data:`RECORDED_PACKAGES` (None where not installed) and the pool's fingerprint."""
+    :data:`RECORDED_PACKAGES` (None where not installed), the pool's fingerprint (its clips'
+    metadata) and :func:`tables_digest` (its tables' bytes)."""
     import platform
     from importlib.metadata import PackageNotFoundError, version
 
@@ -66,7 +86,7 @@ def environment(pool: Pool) -> dict:
         except PackageNotFoundError:
             return None
     return {"python": platform.python_version(), "packages": {n: _version(n) for n in RECORDED_PACKAGES},
-            "pool_fingerprint": pool.fingerprint}
+            "pool_fingerprint": pool.fingerprint, "pool_tables_sha256": tables_digest(pool)}
 
 
 @dataclass(frozen=True)

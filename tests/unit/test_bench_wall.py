@@ -8,7 +8,7 @@ import os
 import pytest
 import torch
 
-from curation.benchmark import RECORDED_PACKAGES, Benchmark, Preset, sample_pool
+from curation.benchmark import RECORDED_PACKAGES, Benchmark, Preset, sample_pool, tables_digest
 from model.reference import EgoMLP
 
 PRESET = Preset(budgets=(0.34,), seeds=(0,), planner="ego-mlp", planner_params={"epochs": 2},
@@ -25,6 +25,24 @@ class _FailsOnSecondFit(EgoMLP):
         return super().fit(*a, **kw)
 
 
+def test_tables_digest_follows_the_tables_bytes(dataset, tmp_path):
+    """The digest changes when one table's bytes change, and not with the sensor files."""
+    import shutil
+
+    from curation.pool import load_pool
+    root, version, _ = dataset
+    copy = tmp_path / "copy"
+    shutil.copytree(root, copy)
+    before = tables_digest(load_pool(str(copy), version, progress=False))
+    assert before == tables_digest(load_pool(root, version, progress=False))
+    lidar = next(p for p in (copy / "samples").rglob("*") if p.is_file())
+    lidar.write_bytes(lidar.read_bytes()[::-1])  # a sensor file: not covered
+    assert tables_digest(load_pool(str(copy), version, progress=False)) == before
+    log = copy / version / "log.json"
+    log.write_text(log.read_text().replace("[", "[ ", 1))  # one table, one byte more
+    assert tables_digest(load_pool(str(copy), version, progress=False)) != before
+
+
 def test_a_failed_call_keeps_the_wall_time_of_its_finished_tasks(pool, tmp_path):
     out = str(tmp_path / "bench")
     with pytest.raises(RuntimeError, match="stopped"):  # the loop task finishes, the 100 % task fails
@@ -37,6 +55,7 @@ def test_a_failed_call_keeps_the_wall_time_of_its_finished_tasks(pool, tmp_path)
     ran_on = sample_pool(pool, None, None, eval_splits=PRESET.eval_splits)
     assert env["pool_fingerprint"] == ran_on.fingerprint and env["packages"]["torch"] == torch.__version__
     assert set(env["packages"]) == set(RECORDED_PACKAGES) and env["python"].count(".") == 2
+    assert env["pool_tables_sha256"] == tables_digest(pool) and len(env["pool_tables_sha256"]) == 64
     # the resume is a second call; the total is the sum of both
     Benchmark(pool, out, PRESET, lambda: EgoMLP(epochs=2), progress=False, log=lambda *_: None).run()
     extra = json.load(open(os.path.join(out, "extra.json")))
