@@ -55,21 +55,21 @@ RECORDED_PACKAGES = ("activead", "torch", "numpy", "pandas", "pyarrow", "scipy",
 
 
 def tables_digest(pool: Pool) -> str | None:
-    """sha256 over the pool's table folder (``dataroot/version``): each file's name and bytes in
+    """sha256 over the pool's table folder (``dataroot/version``): each file's name and sha256 in
     name order. The JSON tables only (poses, annotations, sample records), not the sensor files
     (about 0.4 of the default pool's 4.2 GB, a second to read). None without such a folder."""
     import hashlib
-    root = os.path.join(pool.source.dataroot or "", pool.source.version or "")
-    if not pool.source.dataroot or not pool.source.version or not os.path.isdir(root):
+
+    from curation.manifest import file_sha256
+    src = pool.source
+    root = os.path.join(src.dataroot, src.version) if src.dataroot and src.version else None
+    if root is None or not os.path.isdir(root):
         return None
     h = hashlib.sha256()
     for name in sorted(os.listdir(root)):
         path = os.path.join(root, name)
         if os.path.isfile(path):
-            h.update(name.encode() + b"\0")
-            with open(path, "rb") as f:
-                for chunk in iter(lambda: f.read(1 << 20), b""):
-                    h.update(chunk)
+            h.update(f"{name}\0{file_sha256(path)}\n".encode())
     return h.hexdigest()
 
 
