@@ -4,13 +4,25 @@ training's part, and ask whether a subset that plans well on val also plans well
 
     .venv/bin/python bench/subset_spread.py --out S.json --budget 0.3 --subsets 1000-1011 --seeds 0,1
     .venv/bin/python bench/subset_spread.py --out S.json --summary        # the figures, from the JSON
+    .venv/bin/python bench/subset_spread.py --out G05.json --sampler ego-diversity --gamma 0.5 --budget 0.1
+    .venv/bin/python bench/subset_spread.py --compare G0.json,G05.json,R.json --reference G05.json
 
 Each (subset seed, training seed) trains the planner (``--planner``, default lidar-bev at
 ``--epochs 12``, the selection benchmark's rounds) on ``random_selection(train, round(b · n),
 seed=subset seed)`` with fit seed = training seed, and evaluates it on val and test with VAD's
-metric. The JSON ``{"rows": [{"subset_seed", "seed", "budget", "eval_split", "L2_avg", "col_avg",
-...}]}`` is rewritten atomically after every training; rows already in it are skipped (resume, or
-run two processes on disjoint ``--subsets`` into two files and pass both to ``--summary``).
+metric. ``--sampler ego-diversity --gamma G`` draws Ego-Diversity subsets instead: the method's
+quotas at γ = G and its picks at regular intervals along speed, each leaf's intervals starting at
+u ~ U[0, 1) (``diversity_pick(..., offset_seed=subset seed)``) rather than the method's ½, so one γ
+gives many subsets of the same design (the method's own pick is one of them, u = ½ everywhere). The
+JSON ``{"rows": [{"sampler", "gamma", "subset_seed", "seed", "budget", "eval_split", "L2_avg",
+"col_avg", ...}]}`` is rewritten atomically after every training; rows already in it are skipped
+(resume, or run two processes on disjoint ``--subsets`` into two files and pass both to ``--summary``).
+
+``--compare A.json,B.json+C.json,...`` treats each file (or files joined by ``+``) as one arm (its sampler and γ) and prints, per split
+and metric, each arm's mean over its subsets × seeds with its standard error ``sd(subset means) /
+sqrt(S)`` (which holds the subset's spread and the training's), and each arm's difference from
+``--reference``'s with twice the standard error of that difference (independent subsets:
+sqrt(se_a² + se_b²)).
 
 The summary, per split and metric (L2 avg m, collision avg %), over S subsets × R seeds:
 - ``train_sd``: the pooled within-subset std (the training's noise, same clips, other seed);
@@ -122,6 +134,52 @@ def summary(rows: list[dict]) -> dict:
     return out
 
 
+def arm_of(rows: list[dict], path: str) -> str:
+    """One file's arm label, 'random' or 'ego-diversity γ=G'; a file mixing arms is a SystemExit."""
+    arms = {(r.get("sampler", "random"), r.get("gamma")) for r in rows}
+    if len(arms) != 1:
+        raise SystemExit(f"subset_spread: {path}: rows of {len(arms)} samplers/gammas, want one arm per file")
+    sampler, gamma = arms.pop()
+    return sampler if gamma is None else f"{sampler} γ={gamma:g}"
+
+
+def compare(arms: dict[str, list[dict]], reference: str) -> dict:
+    """{arm: rows} -> {split/metric: {arm: {mean, se, subsets, runs, diff, diff_2se, ratio}}}: each
+    arm's mean over its (subset, seed) runs, se = sd(subset means) / sqrt(S), and against
+    ``reference`` the difference with 2·sqrt(se² + se_ref²) and the ratio of means."""
+    out = {}
+    for split in ("val", "test"):
+        for metric in METRICS:
+            stats = {}
+            for name, rows in arms.items():
+                by = {}
+                for r in rows:
+                    if r["eval_split"] == split:
+                        by.setdefault(r["subset_seed"], []).append(float(r[metric]))
+                means = np.array([np.mean(v) for v in by.values()])
+                if means.size < 2:
+                    raise SystemExit(f"subset_spread: --compare: arm {name} has {means.size} subset(s) on {split}, want >= 2")
+                stats[name] = {"mean": float(np.mean([x for v in by.values() for x in v])),
+                               "se": float(means.std(ddof=1) / np.sqrt(means.size)),
+                               "subsets": int(means.size), "runs": int(sum(len(v) for v in by.values()))}
+            ref = stats[reference]
+            for st in stats.values():
+                st["diff"] = st["mean"] - ref["mean"]
+                st["diff_2se"] = float(2 * np.hypot(st["se"], ref["se"]))
+                st["ratio"] = st["mean"] / ref["mean"]
+            out[f"{split}/{metric}"] = stats
+    return out
+
+
+def print_compare(c: dict, reference: str) -> None:
+    for key, stats in c.items():
+        print(f"{key} (against {reference}):")
+        for name, st in stats.items():
+            beyond = "  beyond 2 se" if abs(st["diff"]) > st["diff_2se"] and name != reference else ""
+            print(f"  {name:<24} {st['mean']:.4f} ± {st['se']:.4f} ({st['subsets']} subsets, {st['runs']} runs)"
+                  f"  diff {st['diff']:+.4f} (2 se {st['diff_2se']:.4f}), {st['ratio']:.3f}x{beyond}")
+
+
 def print_summary(s: dict) -> None:
     for key, d in s.items():
         budget, metric = key.split("/")
@@ -142,6 +200,11 @@ def main() -> None:
     ap.add_argument("--also", default="", help="more result JSONs for --summary, comma-separated")
     ap.add_argument("--summary", action="store_true", help="print the figures from --out (and --also) and exit")
     ap.add_argument("--summary-out", help="with --summary: also write the figures to this JSON")
+    ap.add_argument("--compare", help="arm JSONs, comma-separated: each arm's mean and its difference from --reference")
+    ap.add_argument("--reference", help="with --compare: the arm (one of its files) the others are set against")
+    ap.add_argument("--sampler", default="random", choices=("random", "ego-diversity"),
+                    help="how a subset seed draws its clips (see the docstring)")
+    ap.add_argument("--gamma", type=float, help="with --sampler ego-diversity: Ego-Diversity's γ (required)")
     ap.add_argument("--planner", default="lidar-bev", choices=tuple(pb.VARIANTS))
     ap.add_argument("--budget", type=float, default=0.3, help="fraction of the train split")
     ap.add_argument("--subsets", default="1000-1011", help="subset seeds: '1000-1011' or '1,2,5'")
@@ -159,30 +222,59 @@ def main() -> None:
         if args.summary_out:
             pb.write_results(args.summary_out, s)
         return
+    if args.compare:
+        paths = [x for x in args.compare.split(",") if x]
+        arms = {}
+        for p in paths:     # 'a.json+b.json': one arm run in two files (two processes)
+            rows = [r for part in p.split("+") for r in pb.read_results(part)["rows"]]
+            arms[arm_of(rows, p)] = rows
+        if len(arms) != len(paths):
+            raise SystemExit("subset_spread: --compare: two files hold the same arm")
+        if args.reference not in paths:
+            raise SystemExit(f"subset_spread: --reference must be one of --compare's files, got {args.reference!r}")
+        reference = list(arms)[paths.index(args.reference)]
+        c = compare(arms, reference)
+        print_compare(c, reference)
+        if args.summary_out:
+            pb.write_results(args.summary_out, c)
+        return
+    if (args.sampler == "ego-diversity") != (args.gamma is not None):
+        raise SystemExit("subset_spread: --gamma goes with --sampler ego-diversity, and only with it")
+    if args.gamma is not None and not (np.isfinite(args.gamma) and args.gamma >= 0):
+        raise SystemExit(f"subset_spread: --gamma must be a finite number >= 0, got {args.gamma}")
     if not 0 < args.budget < 1:
         raise SystemExit(f"subset_spread: --budget must be in (0, 1), got {args.budget}")
     subsets, seeds = parse_seeds(args.subsets, "--subsets"), parse_seeds(args.seeds, "--seeds")
+    data = pb.read_results(args.out)
+    arm = (args.sampler, args.gamma)
+    if any((r.get("sampler", "random"), r.get("gamma")) != arm for r in data["rows"]):
+        raise SystemExit(f"subset_spread: {args.out} holds another sampler or gamma's rows; one arm per file")
 
     from curation.loop import budgets
     from curation.pool import load_pool
-    from curation.select.diversity import random_selection
+    from curation.select.diversity import diversity_pick, random_selection
     from model.common import set_threads
 
     pool = load_pool(args.dataroot, args.version)
     train = pool.split("train")
     n = budgets(len(train), [args.budget])[0]
     print(f"pool {pool.source.dataroot}: {n} of {len(train)} train clips per subset; {set_threads()} thread(s)", flush=True)
-    data = pb.read_results(args.out)
-    have = {(r["subset_seed"], r["seed"], float(r["budget"]), r["eval_split"]) for r in data["rows"]}
+
+    def key(r: dict) -> tuple:
+        return r["subset_seed"], r["seed"], float(r["budget"])
+
+    have = {(*key(r), r["eval_split"]) for r in data["rows"]}
     for sub in subsets:
-        ids = random_selection(train, n, seed=sub).ids
+        if args.sampler == "random":
+            ids = random_selection(train, n, seed=sub).ids
+        else:
+            ids, _ = diversity_pick(train.clips, n, args.gamma, offset_seed=sub)
         for seed in seeds:
             if all((sub, seed, args.budget, sp) in have for sp in ("val", "test")):
                 continue
             rows, _ = pb.run_one(pool, args.planner, args.budget, seed, ["val", "test"], args, ids=ids)
-            rows = [{**r, "subset_seed": sub} for r in rows]
-            data["rows"] = [r for r in data["rows"]
-                            if (r["subset_seed"], r["seed"], float(r["budget"])) != (sub, seed, args.budget)] + rows
+            rows = [{**r, "sampler": args.sampler, "gamma": args.gamma, "subset_seed": sub} for r in rows]
+            data["rows"] = [r for r in data["rows"] if key(r) != (sub, seed, args.budget)] + rows
             have |= {(sub, seed, args.budget, r["eval_split"]) for r in rows}
             pb.write_results(args.out, data)
             print(f"subset {sub} seed {seed}: {rows[0]['train_s']:.0f} s; " + ", ".join(

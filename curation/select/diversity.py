@@ -17,6 +17,7 @@ from curation.pool import rules
 from curation.select.selection import Selection, candidate_ids, candidate_mask, resolve_budget
 
 _REMAINDER_DECIMALS = 9  # remainders equal to this precision tie, and ties go to the earlier leaf
+_OFFSET_DENOM = 1 << 20  # regular_picks' offsets in units of 2^-20, so positions are exact integers
 
 
 # --------------------------------------------------------------------------- kernels
@@ -115,14 +116,16 @@ def allocate(counts: pd.Series, n0: int, gamma: float) -> pd.DataFrame:
 
 
 def regular_picks(leaf: np.ndarray, speed: np.ndarray, tiebreak: np.ndarray | None,
-                  quota: np.ndarray) -> np.ndarray:
+                  quota: np.ndarray, offset: np.ndarray | None = None) -> np.ndarray:
     """Rows picked inside each leaf: sorted by speed ascending (ties by ``tiebreak``), positions
-    ⌊(j + ½)·m/q⌋ for j = 0..q−1.
+    ⌊(j + ½)·m/q⌋ for j = 0..q−1 (with ``offset``: ⌊(j + u)·m/q⌋, u the leaf's offset).
 
     leaf: (N,) int leaf code in [0, L); speed: (N,) m/s; tiebreak: (N,) keys with ``.take`` (an array or
     a pandas Index; compared as str, sorted only where (leaf, speed) ties exist) or None (ties then keep
     row order);
-    quota: (L,) int ≤ leaf sizes. Returns row indices, leaf by leaf, slow to fast.
+    quota: (L,) int ≤ leaf sizes; offset: (L,) float in [0, 1), the start of each leaf's intervals
+    (None: ½ for every leaf, the method's; a random u draws a systematic sample of the same spacing,
+    bench/subset_spread.py). Returns row indices, leaf by leaf, slow to fast.
     """
     leaf = np.asarray(leaf, dtype=np.int64)
     speed = np.asarray(speed, dtype=np.float64)
@@ -149,7 +152,14 @@ def regular_picks(leaf: np.ndarray, speed: np.ndarray, tiebreak: np.ndarray | No
     starts = np.concatenate([[0], np.cumsum(m)[:-1]])
     owner = np.repeat(np.arange(quota.size), quota)
     j = np.arange(owner.size) - np.repeat(np.cumsum(quota) - quota, quota)
-    pos = starts[owner] + ((2 * j + 1) * m[owner]) // (2 * quota[owner])
+    if offset is None:
+        pos = starts[owner] + ((2 * j + 1) * m[owner]) // (2 * quota[owner])
+    else:
+        u = np.asarray(offset, dtype=np.float64)
+        if u.shape != quota.shape or not ((u >= 0) & (u < 1)).all():
+            raise SelectionError(f"regular_picks: offset must be ({quota.size},) floats in [0, 1)")
+        U = np.floor(u * _OFFSET_DENOM).astype(np.int64)[owner]   # exact integers: ⌊(j·D + U)·m / (q·D)⌋
+        pos = starts[owner] + ((j * _OFFSET_DENOM + U) * m[owner]) // (quota[owner] * _OFFSET_DENOM)
     return order[pos]
 
 
@@ -191,10 +201,12 @@ def _leaves(clips: pd.DataFrame, keep: np.ndarray | None):
     return rows, combo, counts, codes_of
 
 
-def diversity_pick(clips: pd.DataFrame, n: int, gamma: float, keep: np.ndarray | None = None
-                   ) -> tuple[list[str], pd.DataFrame]:
+def diversity_pick(clips: pd.DataFrame, n: int, gamma: float, keep: np.ndarray | None = None,
+                   offset_seed: int | None = None) -> tuple[list[str], pd.DataFrame]:
     """Ego-Diversity over clips (index clip_id; columns subset, category, avg_speed), only the rows
-    where ``keep`` (n_clips,) bool is True if given.
+    where ``keep`` (n_clips,) bool is True if given. ``offset_seed``: None for the method's picks;
+    an int draws each leaf's start u ~ U[0, 1) (``default_rng(offset_seed)``, leaves in the table's
+    order), another subset of the same quotas and spacing (a study's sampler, not a strategy).
 
     Returns (ids in selection order, allocation table with ``picked`` filled in).
     """
@@ -202,7 +214,8 @@ def diversity_pick(clips: pd.DataFrame, n: int, gamma: float, keep: np.ndarray |
     speed = clips["avg_speed"].to_numpy(np.float64)[rows]
     table = allocate(counts, n, gamma)
     codes = codes_of(table)
-    picked = regular_picks(codes, speed, _Rows(clips.index, rows), table["quota"].to_numpy())
+    offset = None if offset_seed is None else np.random.default_rng(int(offset_seed)).random(len(table))
+    picked = regular_picks(codes, speed, _Rows(clips.index, rows), table["quota"].to_numpy(), offset)
     table["picked"] = np.bincount(codes[picked], minlength=len(table)).astype(np.int64)
     return pa.array(clips.index.take(rows[picked]), type=pa.string()).to_pylist(), table
 

@@ -64,6 +64,9 @@ def test_seed_lists_and_ranges():
 @pytest.mark.parametrize("argv, message", [
     (["--budget", "1.5"], "--budget must be in \\(0, 1\\), got 1.5"),
     (["--subsets", "10-x"], "--subsets: '10-x' is not a seed"),
+    (["--gamma", "0.5"], "--gamma goes with --sampler ego-diversity"),
+    (["--sampler", "ego-diversity"], "--gamma goes with --sampler ego-diversity"),
+    (["--sampler", "ego-diversity", "--gamma", "-1"], "--gamma must be a finite number >= 0, got -1.0"),
 ])
 def test_bad_flags_are_one_line_before_any_pool_is_read(monkeypatch, tmp_path, argv, message):
     m = _mod()
@@ -72,3 +75,61 @@ def test_bad_flags_are_one_line_before_any_pool_is_read(monkeypatch, tmp_path, a
     with pytest.raises(SystemExit, match=message):
         m.main()
     assert not (tmp_path / "s.json").exists()
+
+
+def _arm(sampler, gamma, means, noise=0.0, seeds=2):
+    """Rows of one arm: subset s has mean means[s] on both splits, runs ± noise about it."""
+    return [{"sampler": sampler, "gamma": gamma, "subset_seed": s, "seed": k, "budget": 0.1, "eval_split": sp,
+             "L2_avg": means[s] + noise * (-1) ** k, "col_avg": means[s]}
+            for sp in ("val", "test") for s in range(len(means)) for k in range(seeds)]
+
+
+def test_compare_by_hand():
+    m = _mod()
+    arms = {"ego-diversity γ=0.5": _arm("ego-diversity", 0.5, [1.0, 3.0], noise=0.5),
+            "random": _arm("random", None, [2.0, 2.0, 5.0])}
+    c = m.compare(arms, "ego-diversity γ=0.5")["val/L2_avg"]
+    ref, rnd = c["ego-diversity γ=0.5"], c["random"]
+    assert ref["mean"] == 2.0 and ref["se"] == pytest.approx(np.sqrt(2.0) / np.sqrt(2))   # sd of (1, 3) / sqrt 2
+    assert ref["diff"] == 0.0 and ref["subsets"] == 2 and ref["runs"] == 4
+    assert rnd["mean"] == 3.0 and rnd["se"] == pytest.approx(np.sqrt(3.0) / np.sqrt(3))
+    assert rnd["diff"] == 1.0 and rnd["diff_2se"] == pytest.approx(2 * np.hypot(1.0, 1.0))
+    assert rnd["ratio"] == pytest.approx(1.5)
+
+
+def test_one_arm_per_file(tmp_path):
+    m = _mod()
+    with pytest.raises(SystemExit, match="x.json: rows of 2 samplers/gammas"):
+        m.arm_of(_arm("random", None, [1.0, 2.0]) + _arm("ego-diversity", 1.0, [1.0, 2.0]), "x.json")
+    assert m.arm_of(_arm("ego-diversity", 0.8, [1.0, 2.0]), "x.json") == "ego-diversity γ=0.8"
+    assert m.arm_of([{k: v for k, v in r.items() if k not in ("sampler", "gamma")}
+                     for r in _arm("random", None, [1.0])], "old.json") == "random"    # files from before the flag
+
+
+def test_a_file_of_another_arm_is_refused_before_any_pool_is_read(monkeypatch, tmp_path):
+    m = _mod()
+    out = tmp_path / "s.json"
+    m.pb.write_results(str(out), {"rows": _arm("random", None, [1.0, 2.0])})
+    before = out.read_bytes()
+    monkeypatch.setattr(sys, "argv", ["subset_spread.py", "--out", str(out), "--dataroot", str(tmp_path / "none"),
+                                      "--sampler", "ego-diversity", "--gamma", "1"])
+    with pytest.raises(SystemExit, match="holds another sampler or gamma's rows"):
+        m.main()
+    assert out.read_bytes() == before
+
+
+def test_compare_cli_joins_files_and_checks_the_reference(monkeypatch, tmp_path, capsys):
+    m = _mod()
+    a, b1, b2 = (str(tmp_path / n) for n in ("a.json", "b1.json", "b2.json"))
+    m.pb.write_results(a, {"rows": _arm("ego-diversity", 0.5, [1.0, 1.2])})
+    rows = _arm("random", None, [2.0, 2.2, 2.1, 2.3])
+    m.pb.write_results(b1, {"rows": [r for r in rows if r["subset_seed"] < 2]})
+    m.pb.write_results(b2, {"rows": [r for r in rows if r["subset_seed"] >= 2]})
+    monkeypatch.setattr(sys, "argv", ["subset_spread.py", "--out", a, "--compare", f"{a},{b1}+{b2}",
+                                      "--reference", a, "--summary-out", str(tmp_path / "c.json")])
+    m.main()
+    out = capsys.readouterr().out
+    assert "random" in out and "4 subsets, 8 runs" in out and "beyond 2 se" in out
+    monkeypatch.setattr(sys, "argv", ["subset_spread.py", "--out", a, "--compare", a, "--reference", b1])
+    with pytest.raises(SystemExit, match="--reference must be one of --compare's files"):
+        m.main()

@@ -61,6 +61,40 @@ def test_regular_interval_positions():
     assert (9 - rows).tolist() == [1, 5, 8]
 
 
+@settings(max_examples=100, deadline=None)
+@given(sizes=st.lists(st.integers(0, 40), min_size=1, max_size=8), data=st.data())
+def test_regular_picks_with_offsets(sizes, data):
+    # a start u per leaf: q distinct rows of that leaf, one in each interval [k·m/q, (k+1)·m/q) of its
+    # speed order; u = ½ is the method's positions exactly
+    sizes = np.array(sizes)
+    quota = np.array([data.draw(st.integers(0, m)) for m in sizes])
+    u = np.array([data.draw(st.floats(0, 1, exclude_max=True)) for _ in sizes])
+    leaf = np.repeat(np.arange(sizes.size), sizes)
+    perm = np.random.default_rng(0).permutation(leaf.size)
+    leaf, speed = leaf[perm], np.random.default_rng(1).random(leaf.size)
+    rows = regular_picks(leaf, speed, None, quota, u)
+    assert np.bincount(leaf[rows], minlength=sizes.size).tolist() == quota.tolist()
+    assert np.unique(rows).size == rows.size
+    for lf in np.flatnonzero(quota):
+        mine = rows[leaf[rows] == lf]
+        rank = np.argsort(np.argsort(speed[leaf == lf]))[np.searchsorted(np.flatnonzero(leaf == lf), mine)]
+        k = np.arange(quota[lf])
+        assert (rank >= np.floor(k * sizes[lf] / quota[lf])).all() and (rank < (k + 1) * sizes[lf] / quota[lf]).all()
+    half = regular_picks(leaf, speed, None, quota, np.full(sizes.size, 0.5))
+    assert half.tolist() == regular_picks(leaf, speed, None, quota).tolist()
+
+
+def test_offsets_are_checked_and_offset_seed_draws_other_subsets():
+    with pytest.raises(SelectionError, match="offset"):
+        regular_picks(np.zeros(4, int), np.arange(4.0), None, np.array([2]), np.array([1.0]))
+    clips = pd.DataFrame({"subset": "DS", "category": "S", "avg_speed": np.arange(40.0)},
+                         index=pd.Index([f"c{i:02d}" for i in range(40)], name="clip_id"))
+    method, _ = diversity_pick(clips, 4, 0.5)
+    drawn = [diversity_pick(clips, 4, 0.5, offset_seed=s)[0] for s in range(6)]
+    assert drawn[0] == diversity_pick(clips, 4, 0.5, offset_seed=0)[0]       # seeded
+    assert len({tuple(d) for d in drawn}) > 1 and method == ["c05", "c15", "c25", "c35"]
+
+
 def test_speed_ties_broken_by_clip_id():
     clips = pd.DataFrame({"subset": "DS", "category": "S", "avg_speed": [1.0, 1.0, 1.0, 0.5]},
                          index=pd.Index(["c", "a", "b", "z"], name="clip_id"))
