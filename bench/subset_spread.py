@@ -24,17 +24,22 @@ sqrt(S)`` (which holds the subset's spread and the training's), and each arm's d
 ``--reference``'s with twice the standard error of that difference (independent subsets:
 sqrt(se_a² + se_b²)).
 
-The summary, per split and metric (L2 avg m, collision avg %), over S subsets × R seeds:
-- ``train_sd``: the pooled within-subset std (the training's noise, same clips, other seed);
-- ``subset_sd``: sqrt(max(var(subset means) − train_sd² / R, 0)), the std a subset's own choice
-  adds (a one-way random-effects estimate);
-- ``subset_sd_hi``: a one-sided 95 % upper confidence limit of ``subset_sd`` (the balanced one-way
-  ANOVA's: θ = σ²_subset / σ²_train ≤ (F_obs / F_0.05(S−1, S(R−1)) − 1) / R, times the within
-  mean square; the F quantile from 200,000 seeded draws), assuming normal errors;
+The summary, per split and metric (L2 avg m, collision avg %), over S subsets × R seeds. Every
+subset is trained with the same R training seeds, and a seed's initialisation is shared by all
+subsets (in the studies of 2026-12-22 and 2026-12-24 seed 1's L2 is above seed 0's by 2–9
+standard errors of that mean difference), so the runs follow a two-way model, run = grand +
+subset + seed + noise:
+- ``noise_sd``: the residual std of that model (Σ e² / ((S−1)(R−1)), the subset × seed noise);
+- ``seed_sd``: sqrt(max(var(seed means) − noise_sd² / S, 0)), the std of the seeds' shared part;
+- ``train_sd``: sqrt(seed_sd² + noise_sd²), the spread of one subset's runs over new seeds;
+- ``subset_sd``: sqrt(max(var(subset means) − noise_sd² / R, 0)), the std a subset's own choice
+  adds (the seed effect is common to every subset mean and leaves it out);
+- ``subset_sd_hi``: a one-sided 95 % upper confidence limit of ``subset_sd`` (the balanced two-way
+  ANOVA's: θ = σ²_subset / σ²_noise ≤ (F_obs / F_0.05(S−1, (S−1)(R−1)) − 1) / R, times the
+  residual mean square; the F quantile from 200,000 seeded draws), assuming normal errors;
 - ``r_val_test``: Pearson's r across subsets between their val and test means, and
-  ``r_within``: the same between the runs' deviations from their subset's mean (the training's
-  noise alone). A high ``r_within`` says a run that is good on val is good on test whatever its
-  clips: a better-trained model, which a high ``r_val_test`` can then be made of;
+  ``r_within``: the same between the runs' residuals (the noise alone, the seed's shared part
+  removed); ``seed_diff``: with two seeds, the mean over subsets of seed 2nd − seed 1st;
 - ``best_on_val``: the subset with the lowest val mean, and its test mean / the mean over subsets:
   what picking the best of S random subsets with hindsight on val buys on test.
 """
@@ -82,13 +87,23 @@ def spread(rows: list[dict], split: str, metric: str) -> dict:
     return {"subsets": len(subsets), "seeds": seeds, "mean": float(x.mean()), **components(x),
             "subset_sd_hi": upper_subset_sd(x),
             "means_sd": float(x.mean(1).std(ddof=1)), "by_subset": dict(zip(subsets, x.mean(1).tolist(), strict=True)),
-            "dev": (x - x.mean(1, keepdims=True)).ravel().tolist()}
+            "seed_diff": float((x[:, 1] - x[:, 0]).mean()) if x.shape[1] == 2 else None,
+            "dev": residuals(x).ravel().tolist()}
 
 
-def mean_squares(x: np.ndarray) -> tuple[float, float]:
-    """(S, R) runs -> (the within-subset variance pooled over the subsets, 0 where R == 1; the
-    variance of the S subset means), both ddof 1."""
-    return (float(x.var(1, ddof=1).mean()) if x.shape[1] > 1 else 0.0), float(x.mean(1).var(ddof=1))
+def residuals(x: np.ndarray) -> np.ndarray:
+    """(S, R) runs -> the two-way model's residuals x − subset mean − seed mean + grand mean."""
+    return x - x.mean(1, keepdims=True) - x.mean(0, keepdims=True) + x.mean()
+
+
+def mean_squares(x: np.ndarray) -> tuple[float, float, float]:
+    """(S, R) runs -> (the residual variance Σ e² / ((S−1)(R−1)), 0 where R == 1; the variance of
+    the S subset means; the variance of the R seed means, 0 where R == 1), ddof 1."""
+    S, R = x.shape
+    if R < 2:
+        return 0.0, float(x.mean(1).var(ddof=1)), 0.0
+    noise = float((residuals(x) ** 2).sum() / ((S - 1) * (R - 1)))
+    return noise, float(x.mean(1).var(ddof=1)), float(x.mean(0).var(ddof=1))
 
 
 def upper_subset_sd(x: np.ndarray, alpha: float = 0.05) -> float:
@@ -96,20 +111,20 @@ def upper_subset_sd(x: np.ndarray, alpha: float = 0.05) -> float:
     S, R = x.shape
     if R < 2:
         return float("nan")
-    ms_w, means_var = mean_squares(x)
-    ms_b = R * means_var
-    f_lo = float(np.quantile(np.random.default_rng(0).f(S - 1, S * (R - 1), 200_000), alpha))
-    theta = max((ms_b / max(ms_w, 1e-300) / f_lo - 1.0) / R, 0.0)
-    return float(np.sqrt(theta * ms_w))
+    ms_e, means_var, _ = mean_squares(x)
+    f_lo = float(np.quantile(np.random.default_rng(0).f(S - 1, (S - 1) * (R - 1), 200_000), alpha))
+    theta = max((R * means_var / max(ms_e, 1e-300) / f_lo - 1.0) / R, 0.0)
+    return float(np.sqrt(theta * ms_e))
 
 
 def components(x: np.ndarray) -> dict:
-    """(S, R) runs -> the one-way random-effects split: train_sd (pooled within-subset std) and
-    subset_sd (sqrt of var(subset means) - train_sd² / R, floored at 0)."""
-    R = x.shape[1]
-    train_var, means_var = mean_squares(x)
-    subset_var = means_var - train_var / R
-    return {"train_sd": float(np.sqrt(train_var)), "subset_sd": float(np.sqrt(max(subset_var, 0.0)))}
+    """(S, R) runs -> the two-way split (see the docstring): noise_sd, seed_sd, train_sd and
+    subset_sd, each variance floored at 0."""
+    S, R = x.shape
+    noise, means_var, seeds_var = mean_squares(x)
+    seed_var = max(seeds_var - noise / S, 0.0)
+    return {"train_sd": float(np.sqrt(seed_var + noise)), "subset_sd": float(np.sqrt(max(means_var - noise / R, 0.0))),
+            "seed_sd": float(np.sqrt(seed_var)), "noise_sd": float(np.sqrt(noise))}
 
 
 def summary(rows: list[dict]) -> dict:
@@ -122,7 +137,8 @@ def summary(rows: list[dict]) -> dict:
             a = np.array([v["by_subset"][s] for s in common])
             b = np.array([t["by_subset"][s] for s in common])
             best = common[int(np.argmin(a))]
-            keys = ("subsets", "seeds", "mean", "train_sd", "subset_sd", "subset_sd_hi", "means_sd")
+            keys = ("subsets", "seeds", "mean", "train_sd", "subset_sd", "subset_sd_hi", "means_sd",
+                    "seed_sd", "noise_sd", "seed_diff")
             out[f"{budget:g}/{metric}"] = {
                 "val": {k: v[k] for k in keys}, "test": {k: t[k] for k in keys},
                 "r_val_test": float(np.corrcoef(a, b)[0, 1]),
@@ -186,11 +202,13 @@ def print_summary(s: dict) -> None:
         print(f"budget {budget}, {metric} ({d['val']['subsets']} subsets x seeds {d['val']['seeds']}):")
         for sp in ("val", "test"):
             x = d[sp]
-            print(f"  {sp:<4} mean {x['mean']:.4f}  train sd {x['train_sd']:.4f} ({x['train_sd'] / x['mean']:.1%})"
+            diff = "" if x["seed_diff"] is None else f", seed {x['seeds'][1]} − seed {x['seeds'][0]} {x['seed_diff']:+.4f}"
+            print(f"  {sp:<4} mean {x['mean']:.4f}  train sd {x['train_sd']:.4f} ({x['train_sd'] / x['mean']:.1%}:"
+                  f" seeds' shared part {x['seed_sd']:.4f}, noise {x['noise_sd']:.4f}{diff})"
                   f"  subset sd {x['subset_sd']:.4f} ({x['subset_sd'] / x['mean']:.1%}; 95 % upper limit"
                   f" {x['subset_sd_hi']:.4f}, {x['subset_sd_hi'] / x['mean']:.1%})  sd of subset means {x['means_sd']:.4f}")
         b = d["best_on_val"]
-        print(f"  r(val, test): subset means {d['r_val_test']:+.2f}, runs about their subset's mean {d['r_within']:+.2f}; best on val (subset {b['subset_seed']}):"
+        print(f"  r(val, test): subset means {d['r_val_test']:+.2f}, runs' residuals {d['r_within']:+.2f}; best on val (subset {b['subset_seed']}):"
               f" val {b['val_ratio']:.3f}x, test {b['test_ratio']:.3f}x the mean; best on test {d['best_on_test_ratio']:.3f}x")
 
 

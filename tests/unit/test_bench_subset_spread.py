@@ -25,11 +25,28 @@ def _rows(x_val, x_test, budget=0.3):
 
 def test_components_by_hand():
     m = _mod()
-    x = np.array([[1.0, 3.0], [5.0, 7.0], [9.0, 11.0]])      # within var 2 each, subset means 2, 6, 10
+    x = np.array([[1.0, 3.0], [5.0, 7.0], [9.0, 11.0]])      # seed 1 = seed 0 + 2 for every subset: no noise
     c = m.components(x)
+    assert c["noise_sd"] == 0.0 and c["seed_sd"] == pytest.approx(np.sqrt(2.0))   # var of seed means 5, 7
     assert c["train_sd"] == pytest.approx(np.sqrt(2.0))
-    assert c["subset_sd"] == pytest.approx(np.sqrt(16.0 - 2.0 / 2))
-    assert m.components(np.array([[0.0, 2.0], [1.0, 1.0]]))["subset_sd"] == 0.0   # floored
+    assert c["subset_sd"] == pytest.approx(4.0)                                    # var of subset means 2, 6, 10
+    y = np.array([[0.0, 2.0], [2.0, 0.0], [1.0, 1.0]])      # no shared seed part; residuals ±1, ±1, 0
+    c = m.components(y)
+    assert c["noise_sd"] == pytest.approx(np.sqrt(2.0)) and c["seed_sd"] == 0.0   # Σe² = 4 over (3−1)(2−1)
+    assert c["subset_sd"] == 0.0                                                   # floored
+
+
+def test_a_shared_seed_effect_does_not_hide_a_subset_effect():
+    # the one-way split counted seed 1's shared offset as training noise and took it off the subsets' spread
+    m = _mod()
+    rng = np.random.default_rng(3)
+    x = rng.normal(0, 1.0, (40, 1)) + np.array([[0.0, 4.0]]) + rng.normal(0, 0.2, (40, 2))
+    c = m.components(x)
+    assert 0.7 < c["subset_sd"] < 1.4 and c["noise_sd"] == pytest.approx(0.2, rel=0.3)
+    assert c["seed_sd"] == pytest.approx(np.sqrt(8.0), rel=0.1)                     # var of (0, 4) = 8
+    s = m.summary(_rows(x, x + rng.normal(0, 0.2, (40, 2))))["0.3/L2_avg"]
+    assert s["val"]["seed_diff"] == pytest.approx(4.0, abs=0.15)
+    assert s["r_within"] < 0.9       # the shared offset alone would make the runs' deviations agree (r near 1)
 
 
 def test_a_real_subset_effect_is_found_and_pure_training_noise_is_not():
