@@ -26,8 +26,8 @@ sqrt(se_a² + se_b²)).
 
 The summary, per split and metric (L2 avg m, collision avg %), over S subsets × R seeds. Every
 subset is trained with the same R training seeds, and a seed's initialisation is shared by all
-subsets (in the studies of 2026-12-22 and 2026-12-24 seed 1's L2 is above seed 0's by 2–9
-standard errors of that mean difference), so the runs follow a two-way model, run = grand +
+subsets (in the random-subset studies of 2026-12-22 and 2026-12-24 seed 1's L2 is above seed
+0's by 2–8 standard errors of that mean difference), so the runs follow a two-way model, run = grand +
 subset + seed + noise:
 - ``noise_sd``: the residual std of that model (Σ e² / ((S−1)(R−1)), the subset × seed noise);
 - ``seed_sd``: sqrt(max(var(seed means) − noise_sd² / S, 0)), the std of the seeds' shared part;
@@ -37,6 +37,7 @@ subset + seed + noise:
 - ``subset_sd_hi``: a one-sided 95 % upper confidence limit of ``subset_sd`` (the balanced two-way
   ANOVA's: θ = σ²_subset / σ²_noise ≤ (F_obs / F_0.05(S−1, (S−1)(R−1)) − 1) / R, times the
   residual mean square; the F quantile from 200,000 seeded draws), assuming normal errors;
+- ``subset_p``: that ANOVA's p-value for no subset effect (the same draws);
 - ``r_val_test``: Pearson's r across subsets between their val and test means, and
   ``r_within``: the same between the runs' residuals (the noise alone, the seed's shared part
   removed); ``seed_diff``: with two seeds, the mean over subsets of seed 2nd − seed 1st;
@@ -85,7 +86,7 @@ def spread(rows: list[dict], split: str, metric: str) -> dict:
         raise SystemExit(f"subset_spread: {split} {metric}: need >= 2 subsets with a common seed, have {len(subsets)}")
     x = np.array([[by[s][k] for k in seeds] for s in subsets])        # (S, R)
     return {"subsets": len(subsets), "seeds": seeds, "mean": float(x.mean()), **components(x),
-            "subset_sd_hi": upper_subset_sd(x),
+            "subset_sd_hi": upper_subset_sd(x), "subset_p": subset_p(x),
             "means_sd": float(x.mean(1).std(ddof=1)), "by_subset": dict(zip(subsets, x.mean(1).tolist(), strict=True)),
             "seed_diff": float((x[:, 1] - x[:, 0]).mean()) if x.shape[1] == 2 else None,
             "dev": residuals(x).ravel().tolist()}
@@ -117,6 +118,17 @@ def upper_subset_sd(x: np.ndarray, alpha: float = 0.05) -> float:
     return float(np.sqrt(theta * ms_e))
 
 
+def subset_p(x: np.ndarray) -> float:
+    """(S, R) runs, R >= 2 -> the two-way ANOVA's p-value for "no subset effect": P(F(S−1,
+    (S−1)(R−1)) ≥ F_obs), from the same 200,000 seeded draws as :func:`upper_subset_sd`."""
+    S, R = x.shape
+    if R < 2:
+        return float("nan")
+    ms_e, means_var, _ = mean_squares(x)
+    f_obs = R * means_var / max(ms_e, 1e-300)
+    return float((np.random.default_rng(0).f(S - 1, (S - 1) * (R - 1), 200_000) >= f_obs).mean())
+
+
 def components(x: np.ndarray) -> dict:
     """(S, R) runs -> the two-way split (see the docstring): noise_sd, seed_sd, train_sd and
     subset_sd, each variance floored at 0."""
@@ -138,7 +150,7 @@ def summary(rows: list[dict]) -> dict:
             b = np.array([t["by_subset"][s] for s in common])
             best = common[int(np.argmin(a))]
             keys = ("subsets", "seeds", "mean", "train_sd", "subset_sd", "subset_sd_hi", "means_sd",
-                    "seed_sd", "noise_sd", "seed_diff")
+                    "seed_sd", "noise_sd", "seed_diff", "subset_p")
             out[f"{budget:g}/{metric}"] = {
                 "val": {k: v[k] for k in keys}, "test": {k: t[k] for k in keys},
                 "r_val_test": float(np.corrcoef(a, b)[0, 1]),
@@ -206,7 +218,8 @@ def print_summary(s: dict) -> None:
             print(f"  {sp:<4} mean {x['mean']:.4f}  train sd {x['train_sd']:.4f} ({x['train_sd'] / x['mean']:.1%}:"
                   f" seeds' shared part {x['seed_sd']:.4f}, noise {x['noise_sd']:.4f}{diff})"
                   f"  subset sd {x['subset_sd']:.4f} ({x['subset_sd'] / x['mean']:.1%}; 95 % upper limit"
-                  f" {x['subset_sd_hi']:.4f}, {x['subset_sd_hi'] / x['mean']:.1%})  sd of subset means {x['means_sd']:.4f}")
+                  f" {x['subset_sd_hi']:.4f}, {x['subset_sd_hi'] / x['mean']:.1%}; F-test p {x['subset_p']:.3f})"
+                  f"  sd of subset means {x['means_sd']:.4f}")
         b = d["best_on_val"]
         print(f"  r(val, test): subset means {d['r_val_test']:+.2f}, runs' residuals {d['r_within']:+.2f}; best on val (subset {b['subset_seed']}):"
               f" val {b['val_ratio']:.3f}x, test {b['test_ratio']:.3f}x the mean; best on test {d['best_on_test_ratio']:.3f}x")

@@ -58,9 +58,11 @@ def test_a_real_subset_effect_is_found_and_pure_training_noise_is_not():
     assert 0.7 < s["val"]["subset_sd"] < 1.4 and s["val"]["train_sd"] == pytest.approx(0.2, rel=0.2)
     assert s["r_val_test"] > 0.9 and abs(s["r_within"]) < 0.3
     assert s["val"]["subset_sd_hi"] >= s["val"]["subset_sd"]
+    assert s["val"]["subset_p"] < 0.001                           # 40 subsets with a real effect
     noise = rng.normal(0, 1.0, (40, 3))
     t = m.summary(_rows(noise, noise + rng.normal(0, 0.1, (40, 3))))["0.3/L2_avg"]
     assert t["val"]["subset_sd"] < 0.35 and t["val"]["subset_sd_hi"] < 0.6
+    assert t["val"]["subset_p"] > 0.01
     assert t["r_within"] > 0.9                                     # the same runs on both splits
 
 
