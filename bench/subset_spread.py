@@ -22,7 +22,8 @@ JSON ``{"rows": [{"sampler", "gamma", "subset_seed", "seed", "budget", "eval_spl
 and metric, each arm's mean over its subsets × seeds with its standard error ``sd(subset means) /
 sqrt(S)`` (which holds the subset's spread and the training's), and each arm's difference from
 ``--reference``'s with twice the standard error of that difference (independent subsets:
-sqrt(se_a² + se_b²)).
+sqrt(se_a² + se_b²)). The arms must share their training seeds, whose common part then cancels in
+a difference.
 
 The summary, per split and metric (L2 avg m, collision avg %), over S subsets × R seeds. Every
 subset is trained with the same R training seeds, and a seed's initialisation is shared by all
@@ -174,7 +175,13 @@ def arm_of(rows: list[dict], path: str) -> str:
 def compare(arms: dict[str, list[dict]], reference: str) -> dict:
     """{arm: rows} -> {split/metric: {arm: {mean, se, subsets, runs, diff, diff_2se, ratio}}}: each
     arm's mean over its (subset, seed) runs, se = sd(subset means) / sqrt(S), and against
-    ``reference`` the difference with 2·sqrt(se² + se_ref²) and the ratio of means."""
+    ``reference`` the difference with 2·sqrt(se² + se_ref²) and the ratio of means. Every arm must
+    hold the same training seeds: their shared part is then common to all arms' means and cancels
+    in the differences, which these se leave out (a SystemExit otherwise)."""
+    seed_sets = {name: sorted({int(r["seed"]) for r in rows}) for name, rows in arms.items()}
+    if len({tuple(v) for v in seed_sets.values()}) > 1:
+        raise SystemExit("subset_spread: --compare: the arms hold other training seeds ("
+                         + "; ".join(f"{k}: {v}" for k, v in seed_sets.items()) + "), want the same seeds in every arm")
     out = {}
     for split in ("val", "test"):
         for metric in METRICS:

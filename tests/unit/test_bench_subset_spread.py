@@ -116,6 +116,13 @@ def test_compare_by_hand():
     assert rnd["ratio"] == pytest.approx(1.5)
 
 
+def test_compare_wants_the_same_training_seeds_in_every_arm():
+    m = _mod()
+    arms = {"random": _arm("random", None, [1.0, 2.0], seeds=2), "ego-diversity γ=1": _arm("ego-diversity", 1.0, [1.0, 2.0], seeds=3)}
+    with pytest.raises(SystemExit, match="--compare: the arms hold other training seeds"):
+        m.compare(arms, "random")
+
+
 def test_one_arm_per_file(tmp_path):
     m = _mod()
     with pytest.raises(SystemExit, match="x.json: rows of 2 samplers/gammas"):
