@@ -49,6 +49,7 @@ subset + seed + noise:
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 
@@ -75,12 +76,23 @@ def parse_seeds(text: str, flag: str = "--subsets") -> list[int]:
     return out
 
 
-def spread(rows: list[dict], split: str, metric: str) -> dict:
-    """The variance split of one split's metric over the rows' subsets × seeds (see the docstring)."""
-    by = {}
+def arm_key(r: dict) -> tuple:
+    """A row's arm: (sampler, gamma); rows from before ``--sampler`` are random's."""
+    return r.get("sampler", "random"), r.get("gamma")
+
+
+def runs_by_subset(rows: list[dict], split: str, metric: str) -> dict[int, dict[int, float]]:
+    """One split's metric as {subset seed: {training seed: value}}."""
+    by: dict[int, dict[int, float]] = {}
     for r in rows:
         if r["eval_split"] == split:
             by.setdefault(r["subset_seed"], {})[r["seed"]] = float(r[metric])
+    return by
+
+
+def spread(rows: list[dict], split: str, metric: str) -> dict:
+    """The variance split of one split's metric over the rows' subsets × seeds (see the docstring)."""
+    by = runs_by_subset(rows, split, metric)
     seeds = sorted(set.intersection(*(set(v) for v in by.values()))) if by else []
     subsets = sorted(by)
     if len(subsets) < 2 or not seeds:
@@ -108,26 +120,34 @@ def mean_squares(x: np.ndarray) -> tuple[float, float, float]:
     return noise, float(x.mean(1).var(ddof=1)), float(x.mean(0).var(ddof=1))
 
 
+@functools.lru_cache(maxsize=8)
+def f_draws(d1: int, d2: int) -> np.ndarray:
+    """200,000 seeded draws of F(d1, d2), shared by :func:`upper_subset_sd` and :func:`subset_p`."""
+    draws = np.random.default_rng(0).f(d1, d2, 200_000)
+    draws.setflags(write=False)     # cached: shared by every caller
+    return draws
+
+
 def upper_subset_sd(x: np.ndarray, alpha: float = 0.05) -> float:
     """(S, R) runs, R >= 2 -> the one-sided (1 - alpha) upper confidence limit of the subset std."""
     S, R = x.shape
     if R < 2:
         return float("nan")
     ms_e, means_var, _ = mean_squares(x)
-    f_lo = float(np.quantile(np.random.default_rng(0).f(S - 1, (S - 1) * (R - 1), 200_000), alpha))
+    f_lo = float(np.quantile(f_draws(S - 1, (S - 1) * (R - 1)), alpha))
     theta = max((R * means_var / max(ms_e, 1e-300) / f_lo - 1.0) / R, 0.0)
     return float(np.sqrt(theta * ms_e))
 
 
 def subset_p(x: np.ndarray) -> float:
     """(S, R) runs, R >= 2 -> the two-way ANOVA's p-value for "no subset effect": P(F(S−1,
-    (S−1)(R−1)) ≥ F_obs), from the same 200,000 seeded draws as :func:`upper_subset_sd`."""
+    (S−1)(R−1)) ≥ F_obs), from :func:`f_draws`, as :func:`upper_subset_sd`."""
     S, R = x.shape
     if R < 2:
         return float("nan")
     ms_e, means_var, _ = mean_squares(x)
     f_obs = R * means_var / max(ms_e, 1e-300)
-    return float((np.random.default_rng(0).f(S - 1, (S - 1) * (R - 1), 200_000) >= f_obs).mean())
+    return float((f_draws(S - 1, (S - 1) * (R - 1)) >= f_obs).mean())
 
 
 def components(x: np.ndarray) -> dict:
@@ -165,7 +185,7 @@ def summary(rows: list[dict]) -> dict:
 
 def arm_of(rows: list[dict], path: str) -> str:
     """One file's arm label, 'random' or 'ego-diversity γ=G'; a file mixing arms is a SystemExit."""
-    arms = {(r.get("sampler", "random"), r.get("gamma")) for r in rows}
+    arms = {arm_key(r) for r in rows}
     if len(arms) != 1:
         raise SystemExit(f"subset_spread: {path}: rows of {len(arms)} samplers/gammas, want one arm per file")
     sampler, gamma = arms.pop()
@@ -187,10 +207,7 @@ def compare(arms: dict[str, list[dict]], reference: str) -> dict:
         for metric in METRICS:
             stats = {}
             for name, rows in arms.items():
-                by = {}
-                for r in rows:
-                    if r["eval_split"] == split:
-                        by.setdefault(r["subset_seed"], []).append(float(r[metric]))
+                by = {k: list(v.values()) for k, v in runs_by_subset(rows, split, metric).items()}
                 means = np.array([np.mean(v) for v in by.values()])
                 if means.size < 2:
                     raise SystemExit(f"subset_spread: --compare: arm {name} has {means.size} subset(s) on {split}, want >= 2")
@@ -285,7 +302,7 @@ def main() -> None:
     subsets, seeds = parse_seeds(args.subsets, "--subsets"), parse_seeds(args.seeds, "--seeds")
     data = pb.read_results(args.out)
     arm = (args.sampler, args.gamma)
-    if any((r.get("sampler", "random"), r.get("gamma")) != arm for r in data["rows"]):
+    if any(arm_key(r) != arm for r in data["rows"]):
         raise SystemExit(f"subset_spread: {args.out} holds another sampler or gamma's rows; one arm per file")
 
     from curation.loop import budgets
