@@ -159,3 +159,15 @@ def test_compare_cli_joins_files_and_checks_the_reference(monkeypatch, tmp_path,
     monkeypatch.setattr(sys, "argv", ["subset_spread.py", "--out", a, "--compare", a, "--reference", b1])
     with pytest.raises(SystemExit, match="--reference must be one of --compare's files"):
         m.main()
+
+
+def test_compare_refuses_an_arm_of_one_subset_and_two_files_of_one_arm(monkeypatch, tmp_path):
+    m = _mod()
+    with pytest.raises(SystemExit, match="--compare: arm random has 1 subset\\(s\\) on val, want >= 2"):
+        m.compare({"random": _arm("random", None, [1.0])}, "random")
+    a, b = str(tmp_path / "a.json"), str(tmp_path / "b.json")
+    for p in (a, b):
+        m.pb.write_results(p, {"rows": _arm("random", None, [1.0, 2.0])})
+    monkeypatch.setattr(sys, "argv", ["subset_spread.py", "--out", a, "--compare", f"{a},{b}", "--reference", a])
+    with pytest.raises(SystemExit, match="--compare: two files hold the same arm"):
+        m.main()
