@@ -7,7 +7,7 @@ scoring at least ``col_score``, a hinge ``max(0, col_margin - d_t)`` on the dist
 the planned waypoint to the agent's most likely predicted position at the same step (the agent
 futures detached), weighted by ``col_weight``; not with ``labels=False`` (plan loss only). The
 defaults are first choices, not tuned; ``min_steps`` is not yet chosen by a learning curve
-(README, "Planners", has what was measured).
+(docs/BENCHMARKS.md, "Planners", has what was measured).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from model.net import AgentBEVNet
 
 @dataclass
 class AgentBEVConfig(LidarBEVConfig):
-    min_steps: int = 1500          # a 10 % round trains as long as this (provisional, see README)
+    min_steps: int = 1500          # a 10 % round trains as long as this (provisional, see docs/BENCHMARKS.md)
     n_agents: int = 16             # top-scored detections the ego query attends to
     dim: int = 64                  # ego query / agent token width
     heads: int = 4

@@ -8,7 +8,7 @@ and the ego state, a DeepSets encoding of the ``agent_plan`` top detections scor
 ``plan_score`` (centre, class, score, velocity; detached, so the plan loss does not train the
 detector). Everything else is lidar-bev's: targets, losses, the optimiser loop, labels only
 through the Oracle. Why velocity: ``bench/headroom.py`` shows that ground-truth boxes alone buy a
-plan head about 1 % of L2, boxes with velocities about 10 % (README, "Planners").
+plan head about 1 % of L2, boxes with velocities about 10 % (docs/BENCHMARKS.md, "Planners").
 """
 
 from __future__ import annotations
