@@ -30,6 +30,14 @@ class SelectionError(ActiveADError):
     """A selection request that cannot be satisfied (budget, parameters, exhausted pool)."""
 
 
+class MissingInputError(SelectionError):
+    """A strategy was run without an input it needs (``what``: outputs, sensors, embeddings)."""
+
+    def __init__(self, message: str, *, what: str):
+        self.what = what
+        super().__init__(message)
+
+
 class ManifestError(ActiveADError):
     """A manifest file that is malformed or does not belong to the pool."""
 

@@ -324,13 +324,15 @@ def _check_cost(cost, selected: list, path: str) -> None:
 
 def read_manifest(path: str) -> Manifest:
     """Read and validate a manifest JSON file."""
+    from curation.errors import PoolError
+    from curation.pool.jsontable import load_json
+
     if not os.path.isfile(path):
         raise ManifestError(f"{path}: manifest file not found")
-    try:
-        with open(path, encoding="utf-8") as f:
-            d = json.load(f)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ManifestError(f"{path}: not valid JSON ({e})") from None
+    try:  # standard JSON only; malformed, nested too deep or not UTF-8 is one line
+        d = load_json(path, "manifest file")
+    except PoolError as e:
+        raise ManifestError(str(e)) from None
     return manifest_from_dict(d, path)
 
 
@@ -381,7 +383,7 @@ def rerun(manifest: Manifest, pool=None, base_dir: str | None = None):
     import numpy as np
 
     from curation import strategies
-    from curation.errors import SelectionError
+    from curation.errors import MissingInputError, SelectionError
     from curation.outputs import load_outputs
 
     try:
@@ -406,6 +408,16 @@ def rerun(manifest: Manifest, pool=None, base_dir: str | None = None):
         raise ManifestError(f"strategy {strat.name} needs sensor inputs, which a manifest does not carry "
                             f"(field 'embeddings' is null)")
     seed = manifest.seed if manifest.seed is not None else 0
+    try:
+        return pool, _rerun_selection(manifest, strat, pool, params, seed, inputs, n)
+    except MissingInputError as e:  # e.g. VAAL's raw sensor rasters, which no manifest carries
+        raise ManifestError(f"strategy {strat.name} needs {e.what}, which a manifest does not carry") from None
+
+
+def _rerun_selection(manifest: Manifest, strat, pool, params, seed: int, inputs, n: int):
+    """The re-run itself: within the recorded cost budget, after the recorded review, or of n clips."""
+    from curation.errors import SelectionError
+
     if manifest.cost is not None:  # a budget in frames, boxes or cost: the costs are estimated again
         from curation.cost import Budget, select_within_budget
 
@@ -413,7 +425,7 @@ def rerun(manifest: Manifest, pool=None, base_dir: str | None = None):
             b = Budget.from_record(manifest.cost)
         except SelectionError as e:
             raise ManifestError(f"field 'cost': {e}") from None
-        return pool, select_within_budget(strat, manifest.step, pool, b, manifest.labeled, params, seed, inputs)
+        return select_within_budget(strat, manifest.step, pool, b, manifest.labeled, params, seed, inputs)
 
     def run(exclude, k):
         return strat.select(manifest.step, pool, k, [*manifest.labeled, *exclude], params, seed, inputs)
@@ -421,8 +433,8 @@ def rerun(manifest: Manifest, pool=None, base_dir: str | None = None):
     if manifest.review is not None:  # the review's approved clips first, its rejected ones excluded
         from curation.review import rerun_reviewed
 
-        return pool, rerun_reviewed(manifest.review, pool, manifest.labeled, manifest.budget, run)
-    return pool, run([], n)
+        return rerun_reviewed(manifest.review, pool, manifest.labeled, manifest.budget, run)
+    return run([], n)
 
 
 def _first_difference(a, b, where: str = "") -> str | None:

@@ -21,6 +21,9 @@ SCHEMA = "activead.outputs/v1"
 OPTIONAL = ("embedding", "agent_velocity")  # keys a file may leave out
 AGENT_CLASSES = ("vehicle", "pedestrian", "cyclist")
 PROB_TOL = 1e-3
+#: ego-frame metres a position may lie from the ego: a 3 s plan or prediction beyond this is a broken
+#: file, and its squares would overflow the criteria's float32 kernels
+MAX_ABS_M = 10_000.0
 MAX_OUTPUTS_BYTES = 8 << 30   # default cap on an outputs file's loaded arrays (bytes)
 MAX_EXPANSION = 200           # a member may expand at most this many times its compressed size
 
@@ -119,7 +122,8 @@ def _first_bad(mask: np.ndarray) -> int:
 
 
 def validate(o: PlannerOutputs, where: str = "PlannerOutputs") -> None:
-    """Shapes, dtypes, CSR offsets, probabilities and finiteness; raises naming key and first bad index."""
+    """Shapes, dtypes, CSR offsets, probabilities, finiteness and positions within :data:`MAX_ABS_M`;
+    raises naming key and first bad index."""
     def err(key, msg):
         raise OutputsError(f"{where}: key '{key}': {msg}")
 
@@ -155,6 +159,13 @@ def validate(o: PlannerOutputs, where: str = "PlannerOutputs") -> None:
         a = getattr(o, key)
         if a is not None and a.size and not np.isfinite(a).all():
             err(key, f"non-finite value at index {_first_bad(~np.isfinite(a))}")
+    for key in ("ego_plan", "agent_xy", "agent_traj"):
+        a = getattr(o, key)
+        bad = np.abs(a) > MAX_ABS_M
+        if bad.any():
+            i = _first_bad(bad)
+            err(key, f"{float(np.abs(a[i]).max()):g} m at index {i}, beyond the {MAX_ABS_M:g} m (ego frame) "
+                     f"a position may lie from the ego")
     if A:
         bad = (o.agent_score < 0) | (o.agent_score > 1)
         if bad.any():

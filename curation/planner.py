@@ -70,10 +70,20 @@ def read_checkpoint(path: str) -> dict:
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise ActiveADError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from None
+        raise ActiveADError(f"{path}: not a readable checkpoint ({type(e).__name__}: {_one_line(e)})") from None
     if not isinstance(ck, dict):
         raise ActiveADError(f"{path}: not a checkpoint (a {type(ck).__name__}, not a dict)")
     return ck
+
+
+def _one_line(e: Exception) -> str:
+    """The line of a torch.load error that says what is wrong: a weights-only refusal's own reason
+    (what the file holds), not torch's advice around it; else the first line."""
+    lines = [t.strip() for t in str(e).splitlines() if t.strip()]
+    reasons = [t for t in lines[1:] if not t.startswith("Check the documentation")]
+    if lines and lines[0].startswith("Weights only load failed") and reasons:
+        return " ".join(reasons)[:300]
+    return (lines[0] if lines else "")[:300]
 
 
 def checkpoint_planner(path: str) -> str | None:
@@ -94,8 +104,8 @@ def checked_config(path: str, config, cls, bounds: dict | None = None) -> dict:
     ``cls`` is the planner's config dataclass: every key must be one of its fields and of its
     default's type (an int for an int field, a finite int or float for a float field, a bool for a
     bool). ``bounds`` (default ``cls.BOUNDS``) maps a field to ``(lo, hi)``, inclusive, or a label to
-    ``(fn, lo, hi)`` with ``fn(values) -> number`` for a bound on derived sizes (a BEV grid's cells
-    per side). Returns the dict to build ``cls`` from; a :class:`CheckpointConfigError` names the file,
+    ``(fn, lo, hi, reads)`` with ``fn(values) -> number`` for a bound on derived sizes (a BEV grid's
+    cells per side), ``reads`` the fields ``fn`` reads, which the error names with their values. Returns the dict to build ``cls`` from; a :class:`CheckpointConfigError` names the file,
     the field and the value otherwise."""
     import math
     from dataclasses import MISSING, fields
@@ -129,16 +139,18 @@ def checked_config(path: str, config, cls, bounds: dict | None = None) -> dict:
         values[key] = value
     full = {f.name: values.get(f.name, f.default) for f in known.values() if f.default is not MISSING}
     specs = (getattr(cls, "BOUNDS", {}) if bounds is None else bounds).items()
-    for key, spec in sorted(specs, key=lambda kv: len(kv[1]) == 3):  # fields first, then derived sizes
-        fn, lo, hi = spec if len(spec) == 3 else (None, *spec)
+    for key, spec in sorted(specs, key=lambda kv: len(kv[1]) == 4):  # fields first, then derived sizes
+        fn, lo, hi, reads = spec if len(spec) == 4 else (None, *spec, ())
         v = fn(full) if fn is not None else full.get(key)
         if v is None:
             continue
         if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
-            where = key if fn is None else f"{key}, from {', '.join(k for k in values) or 'the defaults'}"
-            shown = config.get(key, v) if fn is None else round(v, 6)
-            raise CheckpointConfigError(f"{path}: config field '{where}': {json_text(shown)} is outside "
-                                        f"[{lo:g}, {hi:g}]")
+            if fn is None:
+                raise CheckpointConfigError(f"{path}: config field '{key}': {json_text(config.get(key, v))} is "
+                                            f"outside [{lo:g}, {hi:g}]")
+            given = ", ".join(f"{k}={json_text(full[k])}" for k in reads)
+            raise CheckpointConfigError(f"{path}: config fields {given}: {key} = {json_text(round(v, 6))} is "
+                                        f"outside [{lo:g}, {hi:g}]")
     return values
 
 

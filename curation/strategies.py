@@ -23,7 +23,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from curation.errors import SelectionError
+from curation.errors import MissingInputError, SelectionError
 from curation.select.criteria import CRITERIA, DELTA_D, EPS_A
 from curation.select.plus import DE_KINDS, NORMALISE, PICKS, QUOTAS, activead_plus_selection
 
@@ -208,7 +208,7 @@ def catalogue() -> dict:
 def _need(inputs: Inputs, what: str, strategy: str):
     v = getattr(inputs, what)
     if v is None:
-        raise SelectionError(f"strategy '{strategy}' needs {what} (none given)")
+        raise MissingInputError(f"strategy '{strategy}' needs {what} (none given)", what=what)
     return v
 
 
@@ -321,8 +321,8 @@ def _activeft(pool, labeled, n, params, seed, inputs):
     elif inputs.embeddings is not None:
         source = inputs.embeddings(pool)
     else:
-        raise SelectionError("strategy 'activeft' needs embeddings: planner outputs with an `embedding` key, "
-                             "or sensor inputs for its label-free encoder")
+        raise MissingInputError("strategy 'activeft' needs embeddings: planner outputs with an `embedding` key, "
+                                "or sensor inputs for its label-free encoder", what="embeddings")
     return activeft_selection(pool, source, n, labeled, seed, params.temperature, params.lr, params.max_iter,
                               params.batch_size, inputs.allow_fewer)
 

@@ -33,7 +33,7 @@ class AgentBEVConfig(LidarBEVConfig):
     #: what a checkpoint's config may hold (curation.planner.checked_config), inclusive
     BOUNDS = {**LidarBEVConfig.BOUNDS, "n_agents": (1, 1024), "dim": (1, 4096), "heads": (1, 64),
               "col_weight": (0, 1000), "col_margin": (0, 100), "col_score": (0, 1),
-              "dim modulo heads (the heads split the width)": (lambda c: c["dim"] % c["heads"], 0, 0)}
+              "dim modulo heads (the heads split the width)": (lambda c: c["dim"] % c["heads"], 0, 0, ("dim", "heads"))}
 
 
 def collision_loss(plan: torch.Tensor, agents: dict, margin: float, score_min: float) -> torch.Tensor:

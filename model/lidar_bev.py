@@ -83,7 +83,7 @@ class LidarBEVConfig:
               "resolution": (0.01, 10), "history": (0, 16), "min_steps": (0, 10_000_000), "agent_plan": (0, 256), "vel_weight": (0, 100),
               "plan_score": (0, 1),
               "BEV grid cells per side (2·half_range/resolution)":
-                  (lambda c: 2 * c["half_range"] / c["resolution"], STRIDE, MAX_GRID)}
+                  (lambda c: 2 * c["half_range"] / c["resolution"], STRIDE, MAX_GRID, ("half_range", "resolution"))}
 
     def __post_init__(self):
         check_device(self.device)

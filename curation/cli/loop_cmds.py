@@ -164,7 +164,7 @@ def format_summary(s: dict) -> str:
 
 @app.command("bench")
 def bench(out: Annotated[str, typer.Option("--out", help="Benchmark folder (results.parquet, REPORT.md, charts).")],
-          preset: Annotated[str, typer.Option("--preset", help="quick or full.")] = "quick",
+          preset: Annotated[str, typer.Option("--preset", help="quick, full or paper (curation.benchmark.PRESETS).")] = "quick",
           seeds: Annotated[str | None, typer.Option("--seeds", help="Comma-separated seeds (preset default if unset).")] = None,
           planner: Annotated[str | None, typer.Option("--planner", help="Planner (preset default if unset).")] = None,
           epochs: Epochs = None,

@@ -23,7 +23,7 @@ from curation.select.criteria import DELTA_D, EPS_A
 N = Annotated[int | None, typer.Option("--n", help="Number of clips to select.")]
 Fraction = Annotated[float | None, typer.Option("--fraction", help="Select this fraction of the pool's clips instead of --n.")]
 Labeled = Annotated[str | None, typer.Option("--labeled", help="Manifest of the previous round: its labeled and selected clips are excluded.")]
-Seed = Annotated[int, typer.Option("--seed", help="Random seed (recorded in the manifest).")]
+Seed = Annotated[int, typer.Option("--seed", help="Random seed (recorded in the manifest; null there for a selection that uses none, such as the criteria's top-n query).")]
 Out = Annotated[str, typer.Option("--out", help="Manifest to write (JSON; a CSV twin is written next to it).")]
 Outputs = Annotated[str, typer.Option("--outputs", help="PlannerOutputs file (activead.outputs/v1 .npz).")]
 OutputsOpt = Annotated[str | None, typer.Option("--outputs", help="PlannerOutputs file (activead.outputs/v1 .npz), for strategies that read planner outputs or embeddings.")]

@@ -99,6 +99,9 @@ def _chunks(path: str, chunk_bytes: int):
             raise PoolError(f"malformed JSON: the array does not end with ']' (ends with {tail!r})", path=path)
         end -= 1
         last = mm.rfind(b"}", start, end)
+        if last < 0 and bytes(mm[start:end]).strip(_WS):  # e.g. [1, 2] or [[[...]]]: no record in it
+            head = bytes(mm[start:min(end, start + 40)])
+            raise PoolError(f"expected a JSON array of records (objects), found {head!r}...", path=path)
         if last >= 0 and bytes(mm[last + 1:end]).strip(_WS):
             tail = bytes(mm[max(start, end - 40):end + 1])
             raise PoolError(f"malformed JSON: the array does not end with ']' (ends with {tail!r})", path=path)

@@ -79,7 +79,7 @@ def clip_embeddings(pool, outputs, clip_ids) -> np.ndarray:
     Every key frame of every clip must be in the outputs."""
     o = as_outputs(outputs)
     if o.embedding is None:
-        raise OutputsError("outputs: key 'embedding' is missing (needed for coreset / activeft)")
+        raise OutputsError("outputs: key 'embedding' is missing (the clip embeddings are read from it)")
     clip_ids = list(clip_ids)
     rows = pool.frame_rows(clip_ids)
     tok = pool.frames["sample_token"].to_numpy()[rows]

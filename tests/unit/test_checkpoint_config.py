@@ -1,11 +1,13 @@
 """Checkpoint configs are checked like CLI arguments before a planner is built from them."""
 
 import json
+import os
 from dataclasses import dataclass
 
 import pytest
 import torch
 
+from curation.errors import ActiveADError
 from curation.planner import CheckpointConfigError, checked_config, get_planner
 
 
@@ -18,7 +20,7 @@ def _write(path, planner, config, state=None):
 @pytest.mark.parametrize("planner,config,message", [
     ("lidar-bev", {"half_range": 32.0, "resolution": 0.001}, "config field 'resolution': 0.001 is outside [0.01, 10]"),
     ("lidar-bev", {"resolution": 0}, "config field 'resolution': 0 is outside"),
-    ("lidar-bev", {"half_range": 500.0, "resolution": 0.5}, "BEV grid cells per side"),
+    ("lidar-bev", {"half_range": 500.0, "resolution": 0.5}, "config fields half_range=500.0, resolution=0.5: BEV grid cells per side (2·half_range/resolution) = 2000.0 is outside [4, 512]"),
     ("lidar-bev", {"half_range": 16000.0}, "config field 'half_range': 16000.0 is outside [1, 500]"),
     ("lidar-bev", {"gird": 3}, "config field 'gird' is unknown"),
     ("lidar-bev", {"epochs": "20"}, "config field 'epochs': \"20\" is not an integer"),
@@ -53,14 +55,39 @@ def test_bounds_and_derived_sizes():
         x: float = 1.0
         name: str = "a"
         flag: bool = True
-        BOUNDS = {"n": (1, 10), "cells (n/x)": (lambda c: c["n"] / c["x"], 0, 8)}
+        BOUNDS = {"n": (1, 10), "cells (n/x)": (lambda c: c["n"] / c["x"], 0, 8, ("n", "x"))}
 
     assert checked_config("f", {"n": 3, "x": 2}, C) == {"n": 3, "x": 2.0}
-    with pytest.raises(CheckpointConfigError, match="'x': 0 is outside|cells"):
-        checked_config("f", {"n": 9, "x": 0.5}, C)
+    with pytest.raises(CheckpointConfigError) as e:
+        checked_config("f", {"n": 9, "x": 0.5, "name": "b"}, C)
+    assert str(e.value) == "f: config fields n=9, x=0.5: cells (n/x) = 18.0 is outside [0, 8]"
     with pytest.raises(CheckpointConfigError, match="'name': 3 is not a str"):
         checked_config("f", {"name": 3}, C)
     with pytest.raises(CheckpointConfigError, match="'flag': 1 is not a boolean"):
         checked_config("f", {"flag": 1}, C)
     with pytest.raises(CheckpointConfigError, match="'n': true is not an integer"):
         checked_config("f", {"n": True}, C)
+
+
+class _RunsCode:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_a_checkpoint_that_would_run_code_is_one_line_and_runs_nothing(tmp_path):
+    """torch's weights-only refusal is several lines of advice (among them: load it with
+    weights_only=False); the error keeps only its reason, in one line, and nothing runs."""
+    from curation.planner import read_checkpoint
+
+    marker = tmp_path / "ran"
+    path = str(tmp_path / "evil.pt")
+    torch.save({"format": "activead.checkpoint/v1", "state": _RunsCode(marker)}, path)
+    with pytest.raises(ActiveADError) as e:
+        read_checkpoint(path)
+    text = str(e.value)
+    assert "\n" not in text and text.startswith(f"{path}: not a readable checkpoint (UnpicklingError: "), text
+    assert "posix.system" in text and "weights_only" not in text, text
+    assert not marker.exists()

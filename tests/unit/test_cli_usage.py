@@ -34,3 +34,6 @@ def test_a_usage_error_is_one_line(args, wanted, monkeypatch, capsys):
 def test_help_still_prints_and_exits_0(monkeypatch, capsys):
     code, out, _ = _run(["bench", "--help"], monkeypatch, capsys)
     assert code == 0 and "--budget-unit" in out
+    from curation.benchmark import PRESETS
+
+    assert all(name in out for name in PRESETS), out  # --preset's help names every preset

@@ -211,3 +211,22 @@ def test_outputs_agent_velocity_is_optional_checked_and_kept(tmp_path):
     np.savez(p, **v, embedding=np.array([["x"]] * 2))  # a str embedding: refused, not a ValueError
     with pytest.raises(OutputsError, match="key 'embedding' has dtype"):
         load_outputs(p)
+
+
+@pytest.mark.parametrize("key", ["ego_plan", "agent_xy", "agent_traj"])
+def test_outputs_positions_beyond_ten_km_are_refused(tmp_path, key):
+    """A finite but absurd position (3e38 m would overflow the criteria's float32 squares) is one
+    OutputsError naming the key, the value and the index; 10 km itself is accepted."""
+    v = _valid(2)
+    v.update(agent_offsets=np.array([0, 2, 3], np.int64), agent_xy=np.zeros((3, 2), np.float32),
+             agent_score=np.full(3, 0.5, np.float32), agent_class=np.zeros(3, np.int8),
+             agent_traj=np.zeros((3, 6, 6, 2), np.float32), agent_mode_prob=np.full((3, 6), 1 / 6, np.float32))
+    p = str(tmp_path / "o.npz")
+    v[key] = v[key].copy()
+    v[key].reshape(len(v[key]), -1)[1, 0] = 1e4
+    np.savez(p, **v)
+    load_outputs(p)
+    v[key].reshape(len(v[key]), -1)[1, 0] = -3e38
+    np.savez(p, **v)
+    with pytest.raises(OutputsError, match=rf"key '{key}': 3e\+38 m at index 1, beyond the 10000 m"):
+        load_outputs(p)

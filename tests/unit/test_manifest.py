@@ -157,8 +157,17 @@ def test_unreadable_files(tmp_path):
         read_manifest(str(tmp_path / "none.json"))
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
-    with pytest.raises(ManifestError, match="not valid JSON"):
+    with pytest.raises(ManifestError, match="malformed JSON at line 1"):
         read_manifest(str(bad))
+    deep = tmp_path / "deep.json"  # nested past the parser's recursion limit: one line, no traceback
+    deep.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(ManifestError) as e:
+        read_manifest(str(deep))
+    assert str(e.value) == f"{deep}: malformed JSON: nested too deeply to read"
+    nan = tmp_path / "nan.json"
+    nan.write_text('{"schema": NaN}')
+    with pytest.raises(ManifestError, match="non-standard JSON constant NaN"):
+        read_manifest(str(nan))
     with pytest.raises(ManifestError, match="must not end in .csv"):
         csv_path(str(tmp_path / "x.csv"))
 
@@ -181,3 +190,19 @@ def test_unknown_strategy_reads_but_does_not_verify(pool, tmp_path):
     assert read_manifest(path).strategy == "vaal"
     ok, msg = verify_manifest(read_manifest(path), pool)
     assert not ok and "cannot be re-run" in msg
+
+
+def test_vaal_manifest_with_embeddings_is_reported_not_re_runnable(pool, tmp_path):
+    """A loop's VAAL round records label-free embeddings, but VAAL reads raw sensor rasters: verify
+    says it cannot be re-run (a MISMATCH verdict), and does not escape as a selection error."""
+    import numpy as np
+
+    from curation.select import Selection
+
+    np.save(tmp_path / "embeddings.npy", np.zeros((len(pool.clip_ids), 4), dtype=np.float32))
+    sel = Selection(ids=pool.clip_ids[:2], strategy="vaal", params={"n": 2})
+    m = manifest_from_selection(pool, sel, embeddings_path=str(tmp_path / "embeddings.npy"), base_dir=str(tmp_path))
+    path = str(tmp_path / "v.json")
+    write_manifest(path, m)
+    ok, msg = verify_manifest(read_manifest(path), pool, path=path)
+    assert not ok and msg == "cannot be re-run: strategy vaal needs sensors, which a manifest does not carry", msg

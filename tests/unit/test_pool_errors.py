@@ -72,6 +72,18 @@ def test_truncated_large_table(copy):
         load_pool(root, version)
 
 
+@pytest.mark.parametrize("body", ["[" * 100_000 + "]" * 100_000, "[1, 2, 3]"])
+@pytest.mark.parametrize("name", ["ego_pose", "sample_data"])
+def test_a_streamed_table_without_records_is_named(copy, name, body):
+    """A large table that is an array but holds no record (nested arrays, numbers) is refused naming
+    that table, not read as empty (which would surface as another table's dangling token)."""
+    root, version = copy
+    with open(table(root, version, name), "w") as f:
+        f.write(body)
+    with pytest.raises(PoolError, match=rf"{name}\.json: expected a JSON array of records \(objects\), found"):
+        load_pool(root, version)
+
+
 @pytest.mark.parametrize("name,index,field", [("scene", 2, "description"),             # read whole
                                               ("sample_data", 7, "ego_pose_token")])  # streamed
 def test_record_missing_a_field(copy, name, index, field):
