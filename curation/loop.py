@@ -36,6 +36,7 @@ from curation.planner import progress_kw
 from curation.pool import Pool
 from curation.pool.rules import DEFAULT_TAU_C
 from curation.runlock import run_folder_lock
+from curation.select.criteria import DELTA_D, EPS_A
 
 STATE_SCHEMA = "activead.loop/v1"
 #: a round cache's detection / motion metrics of an eval split (curation.metrics_perception.perception_metrics)
@@ -57,8 +58,8 @@ class LoopConfig:
     tau_c: float = DEFAULT_TAU_C
     alpha: float = 1.0
     beta: float = 1.0
-    eps_a: float = 0.5
-    delta_d: float = 3.0
+    eps_a: float = EPS_A
+    delta_d: float = DELTA_D
     planner: str = "lidar-bev"
     planner_params: dict = field(default_factory=dict)
     train_split: str = "train"

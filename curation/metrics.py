@@ -1,4 +1,4 @@
-"""Open-loop planning metrics (DESIGN.md §3 Evaluation, §9): ``evaluate(..., metric="vad"|"geometric")``.
+"""Open-loop planning metrics (DESIGN.md §3, Evaluation): ``evaluate(..., metric="vad"|"geometric")``.
 
 ``metric="vad"`` (the default) is VAD's own computation, step by step: :mod:`curation.metrics_vad`.
 ``metric="geometric"`` is the kernel of this module, exact box geometry in our ego frame:

@@ -1,4 +1,5 @@
-"""Review decisions (``activead.review/v1``, DESIGN.md §9) and the rule that selection follows them.
+"""Review decisions (``activead.review/v1``, specified here; DESIGN.md §9 has the use case that reads
+them) and the rule that selection follows them.
 
 A review is JSON, written atomically::
 

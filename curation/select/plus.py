@@ -84,7 +84,7 @@ def deficit_quotas(total: np.ndarray, labeled: np.ndarray, available: np.ndarray
     new budget B = Σ labeled + n is B·w with w = total^γ / Σ total^γ; a leaf's need is
     max(B·w − labeled, 0), capped by ``available``; the needs are scaled to n by largest remainder
     (ties to the lower index) and whatever a capped leaf cannot take goes to the leaves with room in
-    proportion to their need, then to their size. Returns (L,) int64 summing to n.
+    proportion to their room (what they can still take). Returns (L,) int64 summing to n.
     """
     total = np.asarray(total, dtype=np.int64)
     labeled = np.asarray(labeled, dtype=np.int64)
