@@ -61,12 +61,27 @@ def _unique(path: str, tokens, field: str = "token") -> None:
                         token=t, field=field)
 
 
-def _finite(path: str, tokens, values: np.ndarray, field: str) -> None:
-    """Raise naming the first record whose ``field`` holds NaN or an infinity."""
-    bad = ~np.isfinite(values).reshape(len(values), -1).all(axis=1)
+#: the largest magnitude a field may hold (m, m/s, m/s², rad/s): far beyond any drive, and small
+#: enough that the float32 BEV and kinematics arithmetic on it stays finite
+MAX_EGO_TRANSLATION_M = 1e6       # ego_pose.translation, global frame
+MAX_SENSOR_TRANSLATION_M = 100.0  # calibrated_sensor.translation, from the ego
+MAX_CAN_VALUE = 1e3               # CAN pose vel, accel, rotation_rate
+
+
+def _finite(path: str, tokens, values: np.ndarray, field: str, limit: float | None = None) -> None:
+    """Raise naming the first record whose ``field`` holds NaN, an infinity, or (with ``limit``) a
+    magnitude above ``limit``."""
+    flat = values.reshape(len(values), -1)
+    bad = ~np.isfinite(flat).all(axis=1)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         raise PoolError(f"holds a non-finite value {values[i].tolist()}", path=path, token=str(tokens[i]), field=field)
+    if limit is not None and len(flat):
+        bad = (np.abs(flat) > limit).any(axis=1)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise PoolError(f"holds {values[i].tolist()}, beyond the {limit:g} this field may hold", path=path,
+                            token=str(tokens[i]), field=field)
 
 
 def _rotations(path: str, tokens, q: np.ndarray, field: str = "rotation") -> None:
@@ -134,7 +149,7 @@ def load_nuscenes(dataroot: str, version: str, splits_file: str | None = None,
     if cal_by_token:
         toks = list(cal_by_token)
         _finite(path("calibrated_sensor"), toks, np.array([cal_by_token[t]["translation"] for t in toks], float),
-                "translation")
+                "translation", MAX_SENSOR_TRANSLATION_M)
         _rotations(path("calibrated_sensor"), toks, np.array([cal_by_token[t]["rotation"] for t in toks], float))
 
     # --- samples: scene membership and chain order -------------------------------------------
@@ -188,7 +203,7 @@ def load_nuscenes(dataroot: str, version: str, splits_file: str | None = None,
     ep_pos = pd.Index(ep_tok).get_indexer(pd.Index(ego_tok))
     trans = _fixed_list(ep, "translation", 3, path("ego_pose"))[ep_pos]
     rot = _fixed_list(ep, "rotation", 4, path("ego_pose"))[ep_pos]
-    _finite(path("ego_pose"), ego_tok, trans, "translation")
+    _finite(path("ego_pose"), ego_tok, trans, "translation", MAX_EGO_TRANSLATION_M)
     _rotations(path("ego_pose"), ego_tok, rot)
 
     # --- per-frame kinematics ----------------------------------------------------------------
@@ -317,8 +332,8 @@ def _can_pose_at(path: str, ts_us: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
     if vel.ndim != 2 or vel.shape[1] != 3 or acc.shape != vel.shape or rr.shape != vel.shape:
         raise PoolError("vel, accel and rotation_rate must have 3 values each", path=path, field="vel")
     for field, v in (("vel", vel), ("accel", acc), ("rotation_rate", rr)):
-        if not np.isfinite(v).all():
-            _finite(path, [f"message #{i}" for i in range(len(v))], v, field)
+        if not (np.isfinite(v).all() and (np.abs(v) <= MAX_CAN_VALUE).all()):
+            _finite(path, [f"message #{i}" for i in range(len(v))], v, field, MAX_CAN_VALUE)
     order = np.argsort(utime, kind="stable")
     utime, vel, acc, rr = utime[order], vel[order], acc[order], rr[order]
     j = np.clip(np.searchsorted(utime, ts_us), 1, len(utime) - 1) if len(utime) > 1 else np.zeros(len(ts_us), int)

@@ -146,6 +146,25 @@ def test_malformed_can_file(copy):
         load_pool(root, version)
 
 
+@pytest.mark.parametrize("where", ["ego_pose", "calibrated_sensor", "can"])
+def test_a_finite_but_absurd_magnitude_is_refused(copy, where):
+    """1e308 m is finite, but the BEV's float32 casts and the kinematics overflow on it: refused,
+    naming file, record and field, in one line."""
+    root, version = copy
+    if where == "can":
+        p = os.path.join(root, "can_bus", "scene-0001_pose.json")
+        msgs = json.load(open(p))
+        msgs[3]["vel"][0] = 1e308
+        json.dump(msgs, open(p, "w"))
+        pattern, field = r"scene-0001_pose\.json: record message #3: field 'vel': holds \[1e\+308", "vel"
+    else:
+        edit(root, version, where, lambda r: [x.__setitem__("translation", [1e308, 0.0, 0.0]) for x in r])
+        pattern, field = rf"{where}\.json: record \w+: field 'translation': holds \[1e\+308, 0\.0, 0\.0\], beyond", "translation"
+    with pytest.raises(PoolError, match=pattern) as e:
+        load_pool(root, version)
+    assert e.value.field == field and "\n" not in str(e.value)
+
+
 def test_streaming_reader_across_tiny_chunks(dataset):
     root, version, _ = dataset
     p = table(root, version, "sample_data")
