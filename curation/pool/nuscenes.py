@@ -63,7 +63,7 @@ def _unique(path: str, tokens, field: str = "token") -> None:
 
 #: the largest magnitude a field may hold (m, m/s, m/s², rad/s): far beyond any drive, and small
 #: enough that the float32 BEV and kinematics arithmetic on it stays finite
-MAX_EGO_TRANSLATION_M = 1e6       # ego_pose.translation, global frame
+MAX_EGO_TRANSLATION_M = 1e8       # ego_pose.translation, global frame (UTM and ECEF coordinates fit)
 MAX_SENSOR_TRANSLATION_M = 100.0  # calibrated_sensor.translation, from the ego
 MAX_CAN_VALUE = 1e3               # CAN pose vel, accel, rotation_rate
 
