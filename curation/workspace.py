@@ -1,9 +1,10 @@
 """What has been done so far: the planner rounds, manifests and reviews the app (and loop runs) wrote.
 
 Folders under ``$ACTIVEAD_HOME/app`` (see :func:`curation.pool.default.activead_home`):
-``rounds/<key>/`` (the app's first round: round0.json, outputs.npz, model.ckpt), ``manifests/``
-(exports), ``reviews/`` (one ``activead.review/v1`` file per pool, :func:`default_review_path`).
-Everything here reads; nothing writes.
+``rounds/<key>/`` (the app's first round: round0.json, outputs.npz, model.ckpt) and ``reviews/``
+(one ``activead.review/v1`` file per pool, :func:`default_review_path`); the notebooks' manifests go
+to the exports folder (:func:`exports_dir`, ``$ACTIVEAD_HOME/exports``). Everything here reads;
+nothing writes.
 """
 
 from __future__ import annotations
@@ -30,9 +31,18 @@ def default_review_path(pool) -> str:
     return str(app_dir() / "reviews" / f"review-{pool.fingerprint[:16]}.json")
 
 
-def default_manifest_dir() -> str:
-    """Where the app's exports go by default: ``app/manifests``."""
-    return str(app_dir() / "manifests")
+EXPORTS_ENV = "ACTIVEAD_EXPORTS"
+
+
+def exports_dir() -> str:
+    """The folder the app's notebooks write manifests under (absolute; not created here):
+    ``$ACTIVEAD_EXPORTS``, else ``$ACTIVEAD_HOME/exports``."""
+    d = os.environ.get(EXPORTS_ENV)
+    if not d:
+        from curation.pool.default import activead_home
+
+        d = os.path.join(str(activead_home()), "exports")
+    return os.path.abspath(os.path.expanduser(d))
 
 
 @dataclass(frozen=True)
@@ -124,11 +134,13 @@ def _rounds_of_run(run: str) -> list[RoundEntry]:
 
 
 def scan(home: Path | None = None, manifest_dirs=(), runs=()) -> Workspace:
-    """The rounds, manifests and reviews under ``home`` (default :func:`app_dir`), the manifests in
-    ``manifest_dirs`` and the rounds of the loop run folders ``runs``; unreadable files are skipped."""
+    """The rounds and reviews under ``home`` (default :func:`app_dir`), the manifests in the exports
+    folder (:func:`exports_dir`, when ``home`` is the default) and in ``manifest_dirs``, and the
+    rounds of the loop run folders ``runs``; unreadable files are skipped."""
     from curation.manifest import read_manifest
     from curation.review import read_review
 
+    exports = [exports_dir()] if home is None else []
     home = Path(home) if home is not None else app_dir()
     rounds = []
     rdir = home / "rounds"
@@ -144,7 +156,7 @@ def scan(home: Path | None = None, manifest_dirs=(), runs=()) -> Workspace:
     for run in runs:
         rounds.extend(_rounds_of_run(str(run)))
     manifests, seen = [], set()
-    for d in [str(home / "manifests"), *map(str, manifest_dirs)]:
+    for d in [*exports, *map(str, manifest_dirs)]:
         for p in _json_files(d):
             if os.path.realpath(p) in seen or _schema(p) != "activead.manifest/v1":
                 continue

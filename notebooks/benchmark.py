@@ -1,8 +1,9 @@
 """Benchmark results: the comparison tables (mean ± std over seeds) and metric-vs-budget curves of a
-bench ``results.parquet`` (columns strategy, budget, seed, metric, value).
+bench ``results.parquet`` (columns strategy, budget, seed, metric, value; eval_split and evaluation
+when present, one of each shown at a time: default test and vad).
 
     marimo run notebooks/benchmark.py -- --results bench/out/results.parquet
-    python notebooks/benchmark.py --results R.parquet [--png-dir DIR]
+    python notebooks/benchmark.py --results R.parquet [--eval-split val] [--kernel geometric] [--png-dir DIR]
 """
 
 import marimo
@@ -21,7 +22,8 @@ with app.setup:
 
 @app.cell
 def _():
-    args = nb.notebook_args(mo, {"results": "bench/out/results.parquet", "metric": None, "png_dir": None})
+    args = nb.notebook_args(mo, {"results": "bench/out/results.parquet", "metric": None, "eval_split": None,
+                                 "kernel": None, "png_dir": None})
     return (args,)
 
 
@@ -36,7 +38,34 @@ def _(args):
 def _(results_box):
     mo.stop(nb.running_as_app(mo) and not os.path.exists(results_box.value),
             mo.md(f"No results at `{results_box.value}` yet: run a benchmark first (see bench/)."))
-    results = nb.read_results(results_box.value)
+    try:
+        all_results = nb.read_results(results_box.value)
+    except nb.NotebookArgError as e:  # in the page, not only on the server's console
+        if not nb.running_as_app(mo):
+            raise
+        mo.stop(True, mo.callout(mo.md(f"**Cannot read the results:** {e}"), kind="danger"))
+    splits, kernels = charts.result_views(all_results)
+    return all_results, kernels, splits
+
+
+@app.cell
+def _(args, kernels, splits):
+    def _choice(options, given, preferred):
+        return given if given in options else preferred if preferred in options else options[-1]
+
+    # one eval split and one metric kernel at a time: a mean over seeds pools nothing else
+    split_pick = mo.ui.dropdown(splits, value=_choice(splits, args["eval_split"], "test"),
+                                label="eval split") if splits else None
+    kernel_pick = mo.ui.dropdown(kernels, value=_choice(kernels, args["kernel"], "vad"),
+                                 label="metric kernel") if kernels else None
+    mo.hstack([w for w in (split_pick, kernel_pick) if w is not None], justify="start")
+    return kernel_pick, split_pick
+
+
+@app.cell
+def _(all_results, kernel_pick, split_pick):
+    results = charts.result_view(all_results, split_pick.value if split_pick is not None else None,
+                                 kernel_pick.value if kernel_pick is not None else None)
     metric_names = sorted(set(results["metric"]))
     return metric_names, results
 
@@ -50,11 +79,12 @@ def _(args, metric_names):
 
 
 @app.cell
-def _(metric, results):
+def _(kernel_pick, metric, results, split_pick):
     summary = charts.summary_table(results)
     table = nb.comparison_table(summary, metric.value)
-    mo.vstack([mo.md(f"## {metric.value}: mean ± std over seeds"), mo.ui.table(table, selection=None),
-               charts.metric_budget_chart(results, metric.value)])
+    view = ", ".join(f"{k} {w.value}" for k, w in (("split", split_pick), ("kernel", kernel_pick)) if w is not None)
+    mo.vstack([mo.md(f"## {metric.value}: mean ± std over seeds" + (f" ({view})" if view else "")),
+               mo.ui.table(table, selection=None), charts.metric_budget_chart(results, metric.value)])
     return summary, table
 
 

@@ -250,9 +250,9 @@ def _(scores, top):
 def _(args, outputs, pool):
     viewer = None
     if args["viewer"] and nb.running_as_app(mo):
-        from curation.viz.scene3d import ClipViewer
+        from curation.viz.scene3d import app_viewer
 
-        viewer = ClipViewer(pool, outputs=outputs)
+        viewer = app_viewer(pool, outputs=outputs)  # one per app process: the previous one is stopped
     return (viewer,)
 
 

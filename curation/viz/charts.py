@@ -251,13 +251,50 @@ def check_results(results: pd.DataFrame, where: str = "results") -> pd.DataFrame
     return results
 
 
+#: the columns of a bench results table that name a view of it (the split evaluated, the metric kernel)
+VIEW_COLUMNS = ("eval_split", "evaluation")
+#: the ``evaluation`` of the perception rows, which every planning kernel's view keeps
+PERCEPTION = "perception"
+
+
+def result_views(results: pd.DataFrame) -> tuple[list[str], list[str]]:
+    """(eval splits, planning kernels) present in a bench results table; empty lists for a table
+    without those columns (one view)."""
+    splits = sorted(set(results["eval_split"].dropna())) if "eval_split" in results else []
+    kernels = sorted(set(results["evaluation"].dropna()) - {PERCEPTION}) if "evaluation" in results else []
+    return splits, kernels
+
+
+def result_view(results: pd.DataFrame, eval_split: str | None = None, kernel: str | None = None) -> pd.DataFrame:
+    """The rows of one eval split and one planning kernel (the perception rows kept), so that a
+    mean over seeds pools nothing else; None leaves that column as it is."""
+    r = results
+    if eval_split is not None and "eval_split" in r:
+        r = r[r["eval_split"] == eval_split]
+    if kernel is not None and "evaluation" in r:
+        own = r["evaluation"] == kernel
+        shared = set(r.loc[own, "metric"])  # a perception row of a metric the kernel has too (frames) goes
+        r = r[own | ((r["evaluation"] == PERCEPTION) & ~r["metric"].isin(shared))]
+    return r
+
+
 def summary_table(results: pd.DataFrame, metric: str | None = None) -> pd.DataFrame:
-    """Mean and std over seeds per strategy × budget (× metric), one row each."""
+    """Mean and population std over seeds per strategy × budget (× metric), one row each. Each seed must hold
+    one value: rows of several eval splits or kernels (:func:`result_view` picks one) are refused."""
     r = check_results(results)
     if metric is not None:
         r = r[r["metric"] == metric]
+    key = ["metric", "strategy", "budget", "seed"]
+    dup = r.duplicated(key, keep=False)
+    if dup.any():
+        first = r[dup].iloc[0]
+        differ = [c for c in VIEW_COLUMNS if c in r and r[dup][c].nunique() > 1]
+        raise ChartError(f"results: {int(dup.sum())} rows repeat a (metric, strategy, budget, seed), e.g. "
+                         f"{first['metric']} / {first['strategy']} / {first['budget']} / seed {first['seed']}"
+                         f"{' across ' + ', '.join(differ) if differ else ''}: pick one view (eval split, kernel)")
     g = r.groupby(["metric", "strategy", "budget"], observed=True)["value"]
-    return g.agg(mean="mean", std="std", seeds="count").reset_index()
+    # the population std (ddof 0), as REPORT.md's and the README's tables print it
+    return g.agg(mean="mean", std=lambda v: v.std(ddof=0), seeds="count").reset_index()
 
 
 FULL_STRATEGY = "full"  # the planner trained on 100 % of the train clips (the bench's reference row)

@@ -16,23 +16,13 @@ import os
 import stat
 
 from curation.errors import ActiveADError
+from curation.workspace import EXPORTS_ENV, exports_dir  # noqa: F401  (the folder is the workspace's)
 
-EXPORTS_ENV = "ACTIVEAD_EXPORTS"
 ANYWHERE_ENV = "ACTIVEAD_ALLOW_WRITE_ANYWHERE"
 
 
 class ExportPathError(ActiveADError):
     """A notebook write path outside the exports folder, through a symlink, or not a file name."""
-
-
-def exports_dir() -> str:
-    """The exports folder (absolute; not created here)."""
-    d = os.environ.get(EXPORTS_ENV)
-    if not d:
-        from curation.pool.default import activead_home
-
-        d = os.path.join(str(activead_home()), "exports")
-    return os.path.abspath(os.path.expanduser(d))
 
 
 def write_anywhere() -> bool:

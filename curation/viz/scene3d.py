@@ -268,6 +268,23 @@ def legend_html() -> str:
 
 
 # ------------------------------------------------------------------ viewer
+_APP_VIEWERS: list = []  # the one viewer of the app's process (app_viewer)
+_APP_LOCK = threading.Lock()
+
+
+def app_viewer(pool: Pool, outputs: PlannerOutputs | None = None) -> ClipViewer:
+    """The review notebook's viewer under ``activead app``: the app's sessions are threads of one
+    process, and each opening (or rerun of the cell) would start a viser server that nothing stops;
+    so the process keeps one, and a new one closes the one before it (an older tab's 3D view then
+    disconnects)."""
+    with _APP_LOCK:
+        while _APP_VIEWERS:
+            _APP_VIEWERS.pop().close()
+        viewer = ClipViewer(pool, outputs=outputs)
+        _APP_VIEWERS.append(viewer)
+        return viewer
+
+
 class ClipViewer:
     """A viser server showing one clip of ``pool`` at a time.
 

@@ -7,6 +7,7 @@ import importlib.util
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -231,6 +232,33 @@ def test_load_lanes_reads_the_sim_format_per_location(tmp_path):
     (tmp_path / "v" / "lanes.json").write_text(json.dumps(doc))
     with pytest.raises(ViewerError, match="lane e1_0: field 'xy'"):
         load_lanes(str(tmp_path), "v", "town-a")
+
+
+def test_the_app_keeps_one_viewer_per_process(small):
+    """Each opening of review.py under the app asks for a viewer; the one before it is stopped, so
+    servers do not pile up (an audit found seven listening after seven openings)."""
+    import socket
+
+    from curation.outputs import load_outputs
+    from curation.viz.scene3d import app_viewer
+
+    root, version, pool, out = small
+    first = app_viewer(pool, outputs=load_outputs(out))
+    second = app_viewer(pool, outputs=load_outputs(out))
+    try:
+        assert first.port != second.port
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:  # the first server's port stops answering
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", first.port)) != 0:
+                    break
+            time.sleep(0.1)
+        else:
+            raise AssertionError(f"the first viewer still listens on {first.port}")
+        with socket.create_connection(("127.0.0.1", second.port), timeout=5):
+            pass
+    finally:
+        second.close()
 
 
 def test_viewer_frames_follow_the_pool(small):

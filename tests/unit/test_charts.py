@@ -109,12 +109,34 @@ def results():
 def test_summary_and_metric_curve(results):
     t = charts.summary_table(results, "l2_avg").set_index(["strategy", "budget"])
     assert t.loc[("activead", 10), "mean"] == pytest.approx(0.5 + 0.1 - 0.1)
-    assert t.loc[("activead", 10), "std"] == pytest.approx(0.1)
+    assert t.loc[("activead", 10), "std"] == pytest.approx(0.1 * (2 / 3) ** 0.5)  # population std, as REPORT.md
     assert t.loc[("random", 20), "seeds"] == 3
     rows = _values(charts.metric_budget_chart(results, "l2_avg"))
     assert {(r["strategy"], r["budget"]) for r in rows} == {(s, b) for s in ("random", "activead") for b in (10, 20)}
     table = comparison_table(charts.summary_table(results), "l2_avg").set_index("strategy")
-    assert table.loc["random", "budget 20"] == "0.9000 ± 0.1000"
+    assert table.loc["random", "budget 20"] == "0.9000 ± 0.0816"
+
+
+def test_a_summary_pools_one_view_only(results):
+    """Rows of two eval splits and two kernels (and perception rows, one of whose metrics the kernels
+    share) are refused as one mean over seeds; result_view picks one split and one kernel."""
+    views = []
+    for split, shift in (("val", 0.0), ("test", 1.0)):
+        for kernel, k_shift in (("vad", 0.0), ("geometric", 0.5)):
+            views.append(results.assign(eval_split=split, evaluation=kernel, value=results["value"] + shift + k_shift))
+        views.append(results.assign(eval_split=split, evaluation="perception", metric="frames", value=7.0))
+        views.append(results.assign(eval_split=split, evaluation="perception", metric="AP", value=0.25))
+    vad_frames = results.assign(eval_split="test", evaluation="vad", metric="frames", value=9.0)
+    allr = pd.concat([*views, vad_frames], ignore_index=True)
+    assert charts.result_views(allr) == (["test", "val"], ["geometric", "vad"])
+    with pytest.raises(charts.ChartError, match=r"rows repeat a \(metric, strategy, budget, seed\).*across eval_split, evaluation"):
+        charts.summary_table(allr, "l2_avg")
+    one = charts.result_view(allr, "test", "vad")
+    t = charts.summary_table(one).set_index(["metric", "strategy", "budget"])
+    assert t.loc[("l2_avg", "activead", 10), "mean"] == pytest.approx(0.5 + 1.0)
+    assert t.loc[("frames", "random", 10), "mean"] == 9.0     # the kernel's own frames, not perception's
+    assert t.loc[("AP", "random", 10), "mean"] == 0.25        # perception kept with the kernel
+    assert (t["seeds"] == 3).all()
 
 
 def test_metric_curve_budgets_in_percent_and_the_full_planner_as_a_reference_line(results):
@@ -132,7 +154,7 @@ def test_metric_curve_budgets_in_percent_and_the_full_planner_as_a_reference_lin
     assert band["encoding"]["y2"]["field"] == "hi"
     rows = spec["datasets"]
     ref = [r for rows_ in rows.values() for r in rows_ if r.get("strategy") == "full"]
-    assert ref and ref[0]["mean"] == pytest.approx(0.22) and ref[0]["std"] == pytest.approx(0.02)
+    assert ref and ref[0]["mean"] == pytest.approx(0.22) and ref[0]["std"] == pytest.approx(0.02 * (2 / 3) ** 0.5)
     curve = [r for rows_ in rows.values() for r in rows_ if r.get("strategy") == "random"]
     assert sorted({r["budget_pct"] for r in curve}) == [10.0, 20.0]
 

@@ -37,3 +37,18 @@ def test_scan_lists_rounds_manifests_and_reviews(pool, tmp_path, monkeypatch):
 def test_scan_of_an_empty_home_is_empty(tmp_path):
     ws = W.scan(home=tmp_path / "nothing")
     assert ws.rounds == [] and ws.manifests == [] and ws.reviews == []
+
+
+def test_the_home_page_lists_the_manifests_the_notebooks_export(pool, tmp_path, monkeypatch):
+    """The notebooks write under the exports folder ($ACTIVEAD_HOME/exports, or $ACTIVEAD_EXPORTS);
+    the default scan lists what they wrote there."""
+    from curation.viz.exports import export_path
+
+    monkeypatch.setenv("ACTIVEAD_HOME", str(tmp_path / "home"))
+    monkeypatch.delenv("ACTIVEAD_EXPORTS", raising=False)
+    assert W.exports_dir() == str(tmp_path / "home" / "exports")
+    path = export_path("labels.json", anywhere=False)
+    write_manifest(path, manifest_from_selection(pool, random_selection(pool, 2, seed=0)))
+    assert [m.path for m in W.scan().manifests] == [path]
+    monkeypatch.setenv("ACTIVEAD_EXPORTS", str(tmp_path / "elsewhere"))
+    assert W.scan().manifests == []
