@@ -357,10 +357,10 @@ class ClipViewer:
                 btn.disabled = f is None
             self._static_scene()
             n = len(self._rows)
-            self.slider.max = max(n - 1, 1)
+            self.slider.max = max(n, 2)
             self.slider.disabled = n < 2
-            if self.slider.value != 0:
-                self.slider.value = 0  # triggers set_frame through the GUI callback
+            if self.slider.value != 1:
+                self.slider.value = 1  # triggers set_frame through the GUI callback
             self.set_frame(0)
 
     def set_frame(self, i: int) -> None:
@@ -369,8 +369,8 @@ class ClipViewer:
             i = int(np.clip(int(i), 0, len(self._rows) - 1))
             self.frame = i
             self._draw_frame(i)
-            if int(self.slider.value) != i:
-                self.slider.value = i
+            if int(self.slider.value) != i + 1:  # the slider counts frames from 1, as the caption
+                self.slider.value = i + 1
             for client in self.server.get_clients().values():
                 self._follow(client)
 
@@ -421,7 +421,7 @@ class ClipViewer:
     def _build_gui(self) -> None:
         gui = self.server.gui
         self.info = gui.add_html("")  # scene text is data: escaped, never rendered as markdown
-        self.slider = gui.add_slider("frame", min=0, max=1, step=1, initial_value=0)
+        self.slider = gui.add_slider("frame", min=1, max=2, step=1, initial_value=1)  # 1..n, as the caption
         self.play_button = gui.add_button("play")
         self.camera_dd = gui.add_dropdown("camera", CAMERAS, initial_value=CAMERAS[0])
         self.sc_button = gui.add_button("go to the SC frame")
@@ -451,8 +451,8 @@ class ClipViewer:
 
         @self.slider.on_update
         def _(_event):
-            if int(self.slider.value) != self.frame:
-                self.set_frame(int(self.slider.value))
+            if int(self.slider.value) - 1 != self.frame:
+                self.set_frame(int(self.slider.value) - 1)
 
         @self.play_button.on_click
         def _(_event):

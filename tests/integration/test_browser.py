@@ -62,7 +62,7 @@ def test_viser_viewer_renders_and_changes_with_the_slider(dataset, browser_conte
         viewer.set_frame(0)
         time.sleep(1.0)
         img0 = client.get_render(360, 480, transport_format="png", timeout=60)
-        viewer.slider.value = 20  # as the GUI would
+        viewer.slider.value = 21  # as the GUI would: the slider counts from 1, frame 20 is its 21
         deadline = time.monotonic() + 10
         while viewer.frame != 20 and time.monotonic() < deadline:
             time.sleep(0.1)

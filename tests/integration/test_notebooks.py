@@ -269,9 +269,9 @@ def test_viewer_frames_follow_the_pool(small):
 
     clip = pool.clips.index[pool.clips["scene_name"] == "scene-0003"][0]
     with ClipViewer(pool, clip, outputs=load_outputs(out), port=free_port()) as v:
-        assert v.host == "127.0.0.1" and v.n_frames == 40 and v.slider.max == 39
+        assert v.host == "127.0.0.1" and v.n_frames == 40 and (v.slider.min, v.slider.max) == (1, 40)
         v.set_frame(12)
-        assert v.frame == 12 and "frame 13/40" in v.info.content
+        assert v.frame == 12 and "frame 13/40" in v.info.content and v.slider.value == 13  # as the caption
         assert "highlighted" in v.info.content
         v.set_frame(99)  # clamped to the last frame
         assert v.frame == 39
