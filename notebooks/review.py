@@ -189,7 +189,9 @@ def _(add_btn, chosen, get_queue, get_review, near, set_queue):
     if add_btn.value and near is not None:  # the chosen clip first (it stays chosen), then its neighbours
         decided_now = get_review().clips
         queued = list(get_queue())
-        queued += [c for c in [chosen, *map(str, near.index)] if c not in queued and c not in decided_now]
+        # the chosen clip always (it is the one under review, decided or not), its neighbours if undecided
+        queued += [c for c in [chosen] if c not in queued]
+        queued += [c for c in map(str, near.index) if c not in queued and c not in decided_now]
         set_queue(queued)
     return
 

@@ -271,7 +271,7 @@ def test_more_like_this_shows_the_neighbours_and_one_click_queues_them(review_se
 
     page.get_by_role("button", name="add them to the review queue", exact=True).click()
     decided = set(json.load(open(review))["clips"]) if os.path.exists(review) else set()
-    queue = [c for c in [chosen, *want.index] if c not in decided]
+    queue = [chosen, *[c for c in want.index if c not in decided]]  # the chosen clip even if decided
     got = _until(lambda: list(_rows(page, "activead-queue")) == queue and _rows(page, "activead-queue"), 60)
     assert got, f"queue {list(_rows(page, 'activead-queue'))}, expected {queue}"
     assert f"Review queue: {len(queue)} clips" in page.locator("h2", has_text="Review queue").inner_text()
