@@ -37,7 +37,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 class Case:
     name: str
     argv: list            # "{ds}", "{out}", "{case}" are substituted
-    expect: str           # a phrase of the one stderr line
+    expect: str | tuple   # a phrase of the one stderr line (a tuple: any one of them)
     setup: object = None  # setup(case_dir, ds) -> None: corrupt the copy, plant files
     lidar: bool = False   # the pool copy needs its LiDAR sweeps (commands that read them)
     out: str | None = "out.bin"   # the output path (pre-filled with PREVIOUS), relative to the case dir
@@ -329,8 +329,12 @@ CASES = [
     Case("can-symlink-outside", POOL, "resolves outside the dataroot", _can_symlink_outside, out=None),
     # data that was silently wrong
     Case("sweep-byte-length", TRAIN, "not a multiple of 20", _sweep_short, lidar=True),
-    Case("ego-pose-nan", POOL, "non-finite", _ego_pose("NaN"), out=None),
-    Case("ego-pose-infinity", POOL, "non-finite", _ego_pose("-Infinity"), out=None),
+    # pyarrow <= 26 parses NaN / Infinity in a streamed table and the pool check names the record;
+    # pyarrow 27 refuses them, and the whole-file re-read names the non-standard constant
+    Case("ego-pose-nan", POOL, ("non-finite", "ego_pose.json: malformed JSON: non-standard JSON constant NaN"),
+         _ego_pose("NaN"), out=None),
+    Case("ego-pose-infinity", POOL, ("non-finite", "ego_pose.json: malformed JSON: non-standard JSON constant -Infinity"),
+         _ego_pose("-Infinity"), out=None),
     Case("ego-pose-zero-rotation", POOL, "is not a rotation", _ego_zero_rotation, out=None),
     Case("can-speed-nan", POOL, "NaN", _can_speed("NaN"), out=None),
     Case("can-speed-overflow", POOL, "non-finite", _can_speed("1e999"), out=None),
@@ -446,7 +450,8 @@ def test_hostile_input_is_refused_cleanly(results, case):
     assert r["rc"] not in (0, -11, 139), f"exit {r['rc']}: {r['stderr'][-2000:]}"
     assert "Traceback" not in r["stderr"], r["stderr"][-3000:]
     assert len(lines) == 1, f"{len(lines)} lines on stderr: {r['stderr'][-2000:]}"
-    assert lines[0].startswith("activead: error: ") and case.expect in lines[0], lines[0]
+    phrases = case.expect if isinstance(case.expect, tuple) else (case.expect,)
+    assert lines[0].startswith("activead: error: ") and any(p in lines[0] for p in phrases), lines[0]
     assert r["changed"] == [], f"written outside the output path: {r['changed'][:5]}"
     assert r["tmp"] == [], f"temporary files left: {r['tmp']}"
     if case.out:
