@@ -105,8 +105,9 @@ def checked_config(path: str, config, cls, bounds: dict | None = None) -> dict:
     default's type (an int for an int field, a finite int or float for a float field, a bool for a
     bool). ``bounds`` (default ``cls.BOUNDS``) maps a field to ``(lo, hi)``, inclusive, or a label to
     ``(fn, lo, hi, reads)`` with ``fn(values) -> number`` for a bound on derived sizes (a BEV grid's
-    cells per side), ``reads`` the fields ``fn`` reads, which the error names with their values. Returns the dict to build ``cls`` from; a :class:`CheckpointConfigError` names the file,
-    the field and the value otherwise."""
+    cells per side), ``reads`` the fields ``fn`` reads, which the error names with their values.
+    Returns the dict to build ``cls`` from; a :class:`CheckpointConfigError` names the file, the
+    field and the value otherwise."""
     import math
     from dataclasses import MISSING, fields
 

@@ -161,7 +161,7 @@ def run_app(dataroot: DataRoot = None, version: Version = None, splits: Splits =
     """Run the curation app: the marimo notebooks against a pool (default: the embedded one, built on
     first use), with the first planner round trained and cached for the review notebook. Only its
     user drives it: a random token in the printed URL, writes under the exports folder."""
-    from curation import api
+    from curation import api, workspace
     from curation.pool.default import activead_home
     from curation.viz import exports as ex
     from curation.viz import notebook as nb
@@ -172,7 +172,7 @@ def run_app(dataroot: DataRoot = None, version: Version = None, splits: Splits =
                            "token (drop --no-token)")
     t0 = time.monotonic()
     nbdir = notebooks_dir()
-    export_dir = os.path.abspath(os.path.expanduser(exports or ex.exports_dir()))
+    export_dir = os.path.abspath(os.path.expanduser(exports or workspace.exports_dir()))
     typer.echo("activead app: opening the pool ...", err=True)
     pool = open_pool(dataroot, version, splits, split)
     if split is None and "train" in set(pool.clips["split"].dropna()):
@@ -197,7 +197,7 @@ def run_app(dataroot: DataRoot = None, version: Version = None, splits: Splits =
     port = port or free
     from curation.viz.app_server import PREWARM_ENV
 
-    env = {**os.environ, nb.SHARED_ARGS_ENV: "1", ex.EXPORTS_ENV: export_dir,
+    env = {**os.environ, nb.SHARED_ARGS_ENV: "1", workspace.EXPORTS_ENV: export_dir,
            ex.ANYWHERE_ENV: "1" if allow_write_anywhere else "",
            PREWARM_ENV: json.dumps({"dataroot": src.dataroot, "version": src.version, "splits": splits,
                                     "split": split})}  # the server reads the pool while it starts

@@ -253,13 +253,13 @@ def check_results(results: pd.DataFrame, where: str = "results") -> pd.DataFrame
 
 #: the columns of a bench results table that name a view of it (the split evaluated, the metric kernel)
 VIEW_COLUMNS = ("eval_split", "evaluation")
-#: the ``evaluation`` of the perception rows, which every planning kernel's view keeps
-PERCEPTION = "perception"
 
 
 def result_views(results: pd.DataFrame) -> tuple[list[str], list[str]]:
     """(eval splits, planning kernels) present in a bench results table; empty lists for a table
     without those columns (one view)."""
+    from curation.benchmark import PERCEPTION  # the perception rows' evaluation (here, not at import)
+
     splits = sorted(set(results["eval_split"].dropna())) if "eval_split" in results else []
     kernels = sorted(set(results["evaluation"].dropna()) - {PERCEPTION}) if "evaluation" in results else []
     return splits, kernels
@@ -268,6 +268,8 @@ def result_views(results: pd.DataFrame) -> tuple[list[str], list[str]]:
 def result_view(results: pd.DataFrame, eval_split: str | None = None, kernel: str | None = None) -> pd.DataFrame:
     """The rows of one eval split and one planning kernel (the perception rows kept), so that a
     mean over seeds pools nothing else; None leaves that column as it is."""
+    from curation.benchmark import PERCEPTION  # kept with every planning kernel
+
     r = results
     if eval_split is not None and "eval_split" in r:
         r = r[r["eval_split"] == eval_split]

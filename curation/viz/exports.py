@@ -16,7 +16,7 @@ import os
 import stat
 
 from curation.errors import ActiveADError
-from curation.workspace import EXPORTS_ENV, exports_dir  # noqa: F401  (the folder is the workspace's)
+from curation.workspace import exports_dir  # the folder is the workspace's
 
 ANYWHERE_ENV = "ACTIVEAD_ALLOW_WRITE_ANYWHERE"
 
