@@ -1,4 +1,4 @@
-"""How much can labels buy the planner at all? An upper bound on the default pool.
+"""How much can labels buy the planner at all? An upper bound on the default pool (or ``--dataroot``).
 
     .venv/bin/python bench/headroom.py --out bench/results/2026-12-16/headroom.json
     .venv/bin/python bench/headroom.py --out /tmp/h.json --seeds 0 --steps 500 --eval-splits val
@@ -13,7 +13,10 @@ evaluates each on val and test with VAD's metric and the geometric one:
   that holds 0.5 s of the agent's future, more than a tracker, which sees the past, can know:
   bench/results/2026-12-22/velocity-tracking/ measures the difference);
 - ``gt-boxes+futures``: plus the agents' ground-truth futures (6 × 2 m): perfect detection and
-  perfect motion prediction.
+  perfect motion prediction;
+- ``gt-boxes+past-velocity`` (on request, ``--models``): the boxes and each agent's displacement
+  *from the previous* key frame / 0.5 s, what a perfect tracker knows at the time (the honest bound
+  for a planner's perception).
 
 Each agent is encoded by a shared MLP with the ego state, max-pooled over agents (DeepSets), and
 concatenated with the ego state; the head predicts residuals (3 commands × 6 × 2 m) on constant
@@ -44,15 +47,18 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from curation.errors import ActiveADError  # noqa: E402
 
 MODELS = ("ego", "gt-boxes", "gt-boxes+velocity", "gt-boxes+futures")
+PAST_MODEL = "gt-boxes+past-velocity"  # on request (--models): the velocity from the previous key frame
 DET_MODELS = ("det-boxes", "det-boxes+velocity", "det-boxes+futures")   # with --detections CKPT
 AGENT_DIM = 2 + 2 + 2 + 3 + 2 + 12 + 6  # xy, log size, sin/cos yaw, class, velocity, future (6 × 2), its mask
 VELOCITY = slice(9, 11)                  # the columns ``gt-boxes`` does not see
 FUTURE = slice(11, AGENT_DIM)            # the columns only ``gt-boxes+futures`` sees
 
 
-def agent_features(labels, lrows: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+def agent_features(labels, lrows: np.ndarray, n: int, velocity: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """Ground-truth agents of frames ``lrows`` of ``labels`` -> (F, n, AGENT_DIM) float32 features of
-    the n nearest (by centre distance, ego frame) and their (F, n) bool mask."""
+    the n nearest (by centre distance, ego frame) and their (F, n) bool mask. ``velocity`` (A, 2) m/s
+    per annotation replaces the velocity columns (default: the displacement to the next key frame)."""
     A = np.zeros((len(lrows), n, AGENT_DIM), np.float32)
     M = np.zeros((len(lrows), n), bool)
     for i, lr in enumerate(lrows):
@@ -60,13 +66,37 @@ def agent_features(labels, lrows: np.ndarray, n: int) -> tuple[np.ndarray, np.nd
         a = s + np.argsort(np.hypot(labels.xy[s:e, 0], labels.xy[s:e, 1]), kind="stable")[:n]
         k = len(a)
         fut = (labels.fut[a] - labels.xy[a][:, None]) * labels.fut_mask[a][..., None]
-        vel = fut[:, 0] / 0.5
+        vel = fut[:, 0] / 0.5 if velocity is None else velocity[a]
         A[i, :k] = np.concatenate([labels.xy[a] / 30.0, np.log(np.maximum(labels.size[a], 0.1)),
                                    np.stack([np.sin(labels.yaw[a]), np.cos(labels.yaw[a])], -1),
                                    np.eye(3)[labels.cls[a]], vel / 10.0, fut.reshape(k, 12) / 10.0,
                                    labels.fut_mask[a]], -1)
         M[i, :k] = True
     return A, M
+
+
+def past_velocity(pool, labels, rows: np.ndarray, lrows: np.ndarray) -> np.ndarray:
+    """(A, 2) m/s, current ego frame: each annotation's displacement from the same instance's
+    annotation on the previous key frame of its clip / 0.5 s (what a perfect tracker knows at the
+    time); 0 where there is none. ``rows`` pool frame rows, ``lrows`` their rows in ``labels``."""
+    X, Y, W = (pool.frames[c].to_numpy()[rows] for c in ("x", "y", "yaw"))
+    clip = pool.frames["clip_id"].to_numpy()[rows]
+    fidx = pool.frames["frame_idx"].to_numpy()[rows]
+    v = np.zeros((len(labels.xy), 2))
+    for i in range(1, len(rows)):
+        if clip[i] != clip[i - 1] or fidx[i] != fidx[i - 1] + 1:
+            continue
+        ps, pe = labels.offsets[lrows[i - 1]], labels.offsets[lrows[i - 1] + 1]
+        prev = {x: ps + k for k, x in enumerate(labels.instance[ps:pe])}
+        c0, s0, c1, s1 = np.cos(W[i - 1]), np.sin(W[i - 1]), np.cos(W[i]), np.sin(W[i])
+        for a in range(labels.offsets[lrows[i]], labels.offsets[lrows[i] + 1]):
+            b = prev.get(labels.instance[a])
+            if b is None:
+                continue
+            gx = c0 * labels.xy[b, 0] - s0 * labels.xy[b, 1] + X[i - 1] - X[i]
+            gy = s0 * labels.xy[b, 0] + c0 * labels.xy[b, 1] + Y[i - 1] - Y[i]
+            v[a] = (labels.xy[a] - (c1 * gx + s1 * gy, -s1 * gx + c1 * gy)) / 0.5
+    return v
 
 
 def nearest_detections(outputs, i: int, n: int, score_min: float = 0.3) -> np.ndarray:
@@ -99,7 +129,7 @@ def detection_features(outputs, n: int, score_min: float = 0.3) -> tuple[np.ndar
     return A, M
 
 
-def split_data(pool, oracle, split: str, n_agents: int, detector=None) -> dict:
+def split_data(pool, oracle, split: str, n_agents: int, detector=None, past: bool = False) -> dict:
     from model.common import ego_state
     ids = list(pool.split(split).clip_ids)
     rows = pool.frame_rows(ids)
@@ -107,11 +137,20 @@ def split_data(pool, oracle, split: str, n_agents: int, detector=None) -> dict:
     lrows = labels.rows_for_tokens(pool.frames["sample_token"].to_numpy(dtype=str)[rows])
     A, M = agent_features(labels, lrows, n_agents)
     d = {"rows": rows, "labels": labels, "ego": ego_state(pool, rows), "A": A, "M": M}
+    if past:  # the same agents with the velocity a perfect tracker knows
+        d["P"], _ = agent_features(labels, lrows, n_agents, past_velocity(pool, labels, rows, lrows))
     if detector is not None:
         sp = pool.split(split)
         out = detector.predict(sp, sp.clip_ids, progress=True)
         d["dA"], d["dM"] = detection_features(out, n_agents)
     return d
+
+
+def input_keys(model: str) -> tuple[str, str, str]:
+    """The keys of :func:`split_data`'s dict that ``model`` reads: ego state, agents, their mask."""
+    if model.startswith("det-"):
+        return "ego", "dA", "dM"
+    return "ego", "P" if model == PAST_MODEL else "A", "M"
 
 
 def make_net(model: str):
@@ -125,7 +164,8 @@ def make_net(model: str):
             super().__init__()
             self.agents = model != "ego"
             kind = model.split("-", 1)[1] if model != "ego" else model
-            self.hide = {"boxes": VELOCITY.start, "boxes+velocity": FUTURE.start}.get(kind, AGENT_DIM)
+            self.hide = {"boxes": VELOCITY.start, "boxes+velocity": FUTURE.start,
+                         "boxes+past-velocity": FUTURE.start}.get(kind, AGENT_DIM)
             self.enc = nn.Sequential(nn.Linear(AGENT_DIM + 6, 64), nn.ReLU(), nn.Linear(64, 64))
             self.head = nn.Sequential(nn.Linear(6 + (64 if self.agents else 0), 128), nn.ReLU(),
                                       nn.Linear(128, 128), nn.ReLU(), nn.Linear(128, 36))
@@ -152,8 +192,7 @@ def train(pool, data: dict, model: str, seed: int, steps: int, batch: int = 256,
     seed_everything(seed)
     rows = data["rows"]
     T = torch.from_numpy
-    det = model.startswith("det-")
-    ego, A, M = T(data["ego"]), T(data["dA" if det else "A"]), T(data["dM" if det else "M"])
+    ego, A, M = (T(data[k]) for k in input_keys(model))
     y = T(pool.ego_fut[rows].astype(np.float32))
     m = T(pool.ego_fut_mask[rows].astype(np.float32))
     cmd = T(pool.command_index[rows].astype(np.int64))
@@ -180,6 +219,8 @@ def main(argv=None) -> int:
     ap.add_argument("--eval-splits", default="val,test")
     ap.add_argument("--models", default=",".join(MODELS))
     ap.add_argument("--detections", help="a lidar-bev checkpoint: add the det-* rows from its detections")
+    ap.add_argument("--dataroot", help="a nuScenes-format pool (default: the embedded default pool)")
+    ap.add_argument("--version", help="its table folder (with --dataroot)")
     args = ap.parse_args(argv)
     import torch
 
@@ -190,9 +231,10 @@ def main(argv=None) -> int:
     from model.common import outputs_for_rows, set_threads
     set_threads()
     models = [m for m in args.models.split(",") if m]
-    bad = [m for m in models if m not in MODELS + DET_MODELS]
+    known = MODELS + (PAST_MODEL,) + DET_MODELS
+    bad = [m for m in models if m not in known]
     if bad:
-        raise ActiveADError(f"--models: unknown model '{bad[0]}' (choose from {', '.join(MODELS + DET_MODELS)})")
+        raise ActiveADError(f"--models: unknown model '{bad[0]}' (choose from {', '.join(known)})")
     detector = None
     if args.detections:
         from curation.planner import get_planner
@@ -200,10 +242,11 @@ def main(argv=None) -> int:
         models += [m for m in DET_MODELS if m not in models]
     elif any(m in DET_MODELS for m in models):
         raise ActiveADError("--models: the det-* rows need --detections CKPT")
-    pool = open_pool()
+    pool = open_pool(args.dataroot, args.version)
     oracle = Oracle(pool)
-    train_data = split_data(pool, oracle, "train", args.agents, detector)
-    evals = {s: split_data(pool, oracle, s, args.agents, detector) for s in args.eval_splits.split(",") if s}
+    past = PAST_MODEL in models
+    train_data = split_data(pool, oracle, "train", args.agents, detector, past)
+    evals = {s: split_data(pool, oracle, s, args.agents, detector, past) for s in args.eval_splits.split(",") if s}
     rows = []
     for seed in [int(s) for s in args.seeds.split(",")]:
         for model in models:
@@ -211,7 +254,7 @@ def main(argv=None) -> int:
             net = train(pool, train_data, model, seed, args.steps)
             train_s = time.perf_counter() - t0
             for split, d in evals.items():
-                keys = ("ego", "dA", "dM") if model.startswith("det-") else ("ego", "A", "M")
+                keys = input_keys(model)
                 with torch.no_grad():
                     plan = net(*(torch.from_numpy(d[k]) for k in keys)).numpy().astype(np.float64)
                 out = outputs_for_rows(pool, d["rows"], plan)

@@ -59,10 +59,16 @@ def exit_one_line(prog: str, error) -> None:
 
 def run_script(main, prog: str):
     """Run a script's ``main()``: a domain error (or a missing file) is :func:`exit_one_line`;
-    otherwise exit with main's return value (None: 0). For the ``bench/`` scripts."""
+    otherwise exit with main's return value (None: 0). A reader that closed the pipe (``| head``)
+    ends it quietly with exit 1, as the CLI does. For the ``bench/`` scripts."""
+    import os
     import sys
     try:
         rv = main()
     except (ActiveADError, FileNotFoundError) as e:
         exit_one_line(prog, e)
+    except BrokenPipeError:
+        # Python's own recipe: stdout's last flush at exit would raise again
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        sys.exit(1)
     sys.exit(rv if isinstance(rv, int) and not isinstance(rv, bool) else 0)

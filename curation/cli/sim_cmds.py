@@ -16,12 +16,15 @@ def build_sim(
     seed: Annotated[int, typer.Option("--seed", help="Seed of the towns, the traffic and the LiDAR noise.")] = 0,
     workers: Annotated[int, typer.Option("--workers", help="Worker processes for SUMO runs and LiDAR.")] = 1,
     version: Annotated[str, typer.Option("--version", help="Table folder name.")] = "v1.0-sim",
+    traffic: Annotated[float, typer.Option("--traffic", help="Multiplier of every condition's vehicle and person "
+                                           "rates (1.0: the default pool's demand).")] = 1.0,
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
 ):
     """Build a simulated pool: SUMO traffic, LiDAR sweeps, the 13 nuScenes tables, CAN bus, maps."""
     from curation.sim import build_pool
 
-    s = build_pool(out, clips=clips, seed=seed, workers=workers, progress=progress, version=version)
+    s = build_pool(out, clips=clips, seed=seed, workers=workers, progress=progress, version=version,
+                   traffic=traffic)
     typer.echo(f"wrote {s['clips']} clips ({', '.join(f'{k} {v}' for k, v in s['splits'].items())}) to "
                f"{s['dataroot']}/{s['version']}: {s['annotations']} boxes, {s['lidar_points'] / 1e6:.1f} M LiDAR "
                f"points, {s['bytes'] / 1e9:.2f} GB, {s['seconds']:.0f} s")

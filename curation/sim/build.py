@@ -12,7 +12,7 @@ from multiprocessing import get_context
 import numpy as np
 
 from curation.errors import ActiveADError
-from curation.sim.conditions import SPLITS, plan_runs
+from curation.sim.conditions import SPLITS, TRAFFIC_RANGE, plan_runs
 from curation.sim.town import LOCATIONS, Town, build_town, drivable_mask, lane_shapes
 
 T0_US = 1_700_000_000_000_000   # the first clip's first key frame, µs (fixed: no wall clock)
@@ -59,18 +59,24 @@ def _render_task(clips, names, t0s, dataroot: str, seed: int, azimuths: int):
 
 
 def build_pool(out: str, clips: int = 1000, seed: int = 0, workers: int = 1, progress: bool = True,
-               version: str = "v1.0-sim", azimuths: int = 180) -> dict:
+               version: str = "v1.0-sim", azimuths: int = 180, traffic: float = 1.0) -> dict:
     """Simulate and write a nuScenes-format pool at ``out/<version>/``.
 
     Writes the 13 tables, ``samples/LIDAR_TOP/*.pcd.bin``, ``can_bus/<scene>_pose.json`` (50 Hz),
     ``maps/*.png`` (drivable mask, 0.1 m per pixel), ``<version>/splits.json`` and the lane centre
-    lines ``<version>/lanes.json`` (see :mod:`curation.sim`). Returns a summary: clips per split
-    and condition, annotations, LiDAR points, bytes on disk, seconds.
+    lines ``<version>/lanes.json`` (see :mod:`curation.sim`). ``traffic`` multiplies every
+    condition's vehicle and person rates (1.0 is the default pool; the completion marker records any
+    other). Returns a summary: clips per split and condition, annotations, LiDAR points, bytes on
+    disk, seconds.
     """
     if not 1 <= clips <= 9999:
         raise SimError(f"--clips must be between 1 and 9999 (scene names are scene-NNNN), got {clips}")
     if workers < 1:
         raise SimError(f"--workers must be >= 1, got {workers}")
+    lo, hi = TRAFFIC_RANGE
+    if not (np.isfinite(traffic) and lo <= traffic <= hi):
+        raise SimError(f"--traffic must be between {lo} and {hi} (a multiplier of the default demand), got {traffic}")
+    params = f"clips={clips} seed={seed}" + ("" if traffic == 1.0 else f" traffic={traffic:g}")
     t_start = time.perf_counter()
     out = os.path.abspath(os.path.expanduser(str(out)))
     if os.path.exists(os.path.join(out, version)):
@@ -80,9 +86,9 @@ def build_pool(out: str, clips: int = 1000, seed: int = 0, workers: int = 1, pro
     from curation.pool.default import COMPLETE_MARKER
     from curation.pool.nuscenes import BUILD_STARTED
     # the reader refuses a folder that holds this but not the completion marker (a killed build)
-    atomic_write_text(os.path.join(out, BUILD_STARTED), f"activead pool build-sim {version} clips={clips} seed={seed}: "
+    atomic_write_text(os.path.join(out, BUILD_STARTED), f"activead pool build-sim {version} {params}: "
                                                         f"complete once {COMPLETE_MARKER} exists\n")
-    plans = plan_runs(clips, seed)
+    plans = plan_runs(clips, seed, traffic=traffic)
     offsets = np.concatenate([[0], np.cumsum([p.clips for p in plans])])
     names = [f"scene-{g + 1:04d}" for g in range(clips)]
     t0s = [T0_US + g * CLIP_GAP_US for g in range(clips)]
@@ -156,9 +162,10 @@ def build_pool(out: str, clips: int = 1000, seed: int = 0, workers: int = 1, pro
     summary = _write_tables(out, version, plans, rendered, names, t0s, seed)
     summary["seconds"] = round(time.perf_counter() - t_start, 1)
     summary["runs"] = len(plans)
+    summary["traffic"] = traffic
     summary["rejected_windows"] = {k: int(sum(s.get(k, 0) for s in stats.values()))
                                    for k in ("windows", "collision", "teleport", "stopped", "valid")}
-    atomic_write_text(os.path.join(out, COMPLETE_MARKER), f"{version} clips={clips} seed={seed}\n")  # last
+    atomic_write_text(os.path.join(out, COMPLETE_MARKER), f"{version} {params}\n")  # last
     return summary
 
 

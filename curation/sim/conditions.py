@@ -8,6 +8,7 @@ imperfection in rain and at night), the demand (fewer cars and people at night) 
 from __future__ import annotations
 
 import hashlib
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,6 +17,7 @@ from curation.sim.town import LOCATIONS
 
 SPLITS = ("train", "val", "test")
 SPLIT_SHARES = (0.70, 0.15, 0.15)
+TRAFFIC_RANGE = (0.25, 4.0)  # allowed demand multipliers (SUMO jams for good beyond 4x)
 
 
 @dataclass(frozen=True)
@@ -67,6 +69,7 @@ class RunPlan:
     location_index: int
     seed: int            # SUMO's and the demand's seed
     clips: int
+    traffic: float = 1.0  # multiplies the condition's vehicle and person rates (1.0: the default pool)
 
 
 def derive_seed(*parts) -> int:
@@ -74,11 +77,14 @@ def derive_seed(*parts) -> int:
     return int(hashlib.md5(":".join(map(str, parts)).encode()).hexdigest()[:8], 16) & 0x7FFFFFFF
 
 
-def plan_runs(clips: int, seed: int = 0, max_clips_per_run: int = 90) -> list[RunPlan]:
+def plan_runs(clips: int, seed: int = 0, max_clips_per_run: int = 90, traffic: float = 1.0) -> list[RunPlan]:
     """Spread ``clips`` over runs: split shares 70/15/15, condition shares per split, at most
-    ``max_clips_per_run`` per run. Train, val and test never share a run (or its agents)."""
+    ``max_clips_per_run`` per run. Train, val and test never share a run (or its agents).
+    ``traffic`` multiplies every run's vehicle and person insertion rates (the seeds do not change)."""
     if clips < 1:
         raise ValueError(f"clips must be >= 1, got {clips}")
+    if not (math.isfinite(traffic) and TRAFFIC_RANGE[0] <= traffic <= TRAFFIC_RANGE[1]):
+        raise ValueError(f"traffic must be between {TRAFFIC_RANGE[0]} and {TRAFFIC_RANGE[1]}, got {traffic}")
     n_towns = len(LOCATIONS)
     plans = []
     names = list(CONDITIONS)
@@ -89,5 +95,6 @@ def plan_runs(clips: int, seed: int = 0, max_clips_per_run: int = 90) -> list[Ru
             k = -(-n // max_clips_per_run)
             for part, m in enumerate(largest_remainder(n, [1.0] * k)):
                 idx = len(plans)
-                plans.append(RunPlan(idx, split, cond, idx % n_towns, derive_seed(seed, split, cond, part), m))
+                plans.append(RunPlan(idx, split, cond, idx % n_towns, derive_seed(seed, split, cond, part), m,
+                                     float(traffic)))
     return plans

@@ -123,13 +123,14 @@ def _random_trips(net: str, out: str, seed: int, end: float, period: float, pref
     randomTrips.main(randomTrips.get_options(args))
 
 
-def write_demand(folder: str, net: str, cond: Condition, seed: int, end: float) -> list[str]:
-    """The vehicle types and the trips of one run; returns the route files for SUMO."""
+def write_demand(folder: str, net: str, cond: Condition, seed: int, end: float, traffic: float = 1.0) -> list[str]:
+    """The vehicle types and the trips of one run; ``traffic`` multiplies the condition's vehicle and
+    person rates (per hour). Returns the route files for SUMO."""
     rng = np.random.default_rng(seed)
     types = os.path.join(folder, "types.add.xml")
     with open(types, "w") as f:
         f.write(_vtypes_xml(cond, rng))
-    veh_h = cond.vehicle_rate
+    veh_h = cond.vehicle_rate * traffic
     mix = (("cars", "passenger", 0.82), ("trucks", "truck", 0.07), ("buses", "bus", 0.03),
            ("bikes", "bicycle", 0.08))
     files = [types]
@@ -145,7 +146,7 @@ def write_demand(folder: str, net: str, cond: Condition, seed: int, end: float) 
                       f'type="{name}" departLane="best"', vclass, fringe=False)
         files.append(out0)
     out = os.path.join(folder, "peds.trips.xml")
-    _random_trips(net, out, seed + 20, end, 3600.0 / cond.person_rate, "pe", 'type="peds"', "pedestrian",
+    _random_trips(net, out, seed + 20, end, 3600.0 / (cond.person_rate * traffic), "pe", 'type="peds"', "pedestrian",
                   persons=True, fringe=False)
     files.append(out)
     return files
@@ -177,7 +178,7 @@ def simulate(plan: RunPlan, folder: str, record_s: float, town_seed: int = 0, on
     cond = CONDITIONS[plan.condition]
     town = build_town(plan.location_index, os.path.join(folder, "town"), seed=town_seed)
     end = WARMUP_S + record_s
-    routes = write_demand(folder, town.net_file, cond, plan.seed, end)
+    routes = write_demand(folder, town.net_file, cond, plan.seed, end, plan.traffic)
     cmd = [sumo_binary("sumo"), "-n", town.net_file, "-a", routes[0], "-r", ",".join(routes[1:]),
            "--step-length", str(STEP_S), "--seed", str(plan.seed), "--begin", "0", "--end", f"{end:.1f}",
            "--lanechange.duration", "3", "--collision.check-junctions", "--collision.action", "warn",

@@ -57,3 +57,12 @@ def test_bad_input_to_a_bench_script_is_one_line(junk, name, args, message):
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and p.stderr.count("\n") == 1 and "Traceback" not in p.stderr, p.stderr
     assert p.stderr.startswith(f"bench/{name}.py: error: ") and message.format(d=junk) in p.stderr, p.stderr
+
+
+def test_a_closed_pipe_ends_a_bench_script_quietly():
+    """`bench/paired.py ... | head` printed Python's BrokenPipeError traceback; now exit 1, no traceback."""
+    p = subprocess.Popen([sys.executable, "bench/paired.py", RECORD, "--strategies", "activead"], cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()                         # the reader is gone before the first line is written
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=120) == 1 and "Traceback" not in err and "BrokenPipe" not in err, err

@@ -167,17 +167,25 @@ def test_a_teams_planner_trains_predicts_evaluates_and_runs_the_loop(plugin, dat
     p = cli(plugin, dataset, "curate", "--planner", "acme", "--budget", "0.67", "--rounds", "2",
             "--out", str(tmp_path / "labels.json"))
     assert p.returncode == 0 and len(json.load(open(tmp_path / "labels.json"))["selected"]) == 2, p.stderr
-    # the benchmark, in spawned processes (--jobs 2) as in one: the same rows
+    # the benchmark in one process, in spawned ones (--jobs 2) and on a local Ray instance: the same rows
+    import importlib.util
+
     import pandas as pd
 
     rows = []
-    for jobs in ("1", "2"):
-        b = str(tmp_path / f"bench{jobs}")
+    engines = [("--jobs", "1"), ("--jobs", "2")]
+    if importlib.util.find_spec("ray") is not None:  # a real local Ray instance, its workers on the same path
+        engines.append(("--engine", "ray"))
+    for flag, value in engines:
+        b = str(tmp_path / f"bench-{value}")
         p = cli(plugin, dataset, "bench", "--preset", "quick", "--planner", "acme", "--strategies", "random,activead",
-                "--eval-split", "val", "--jobs", jobs, "--out", b)
+                "--eval-split", "val", flag, value, "--out", b)
         assert p.returncode == 0, p.stderr
-        rows.append(pd.read_parquet(os.path.join(b, "results.parquet")))
-    assert set(rows[0].strategy) >= {"random", "activead", "full"} and rows[0].equals(rows[1])
+        df = pd.read_parquet(os.path.join(b, "results.parquet"))
+        rows.append(df.sort_values(list(df.columns[:-1]), kind="stable").reset_index(drop=True))
+    assert set(rows[0].strategy) >= {"random", "activead", "full"}
+    for other in rows[1:]:
+        pd.testing.assert_frame_equal(rows[0], other)
 
 
 @pytest.mark.parametrize("name, extra, message", [

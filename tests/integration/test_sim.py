@@ -189,3 +189,20 @@ def test_bad_arguments_are_domain_errors(tmp_path, built):
         build_pool(str(tmp_path / "x"), clips=0, progress=False)
     with pytest.raises(ActiveADError, match="already exists"):
         build_pool(built[0], clips=1, progress=False)
+    for bad in (0.0, 9.0, float("nan")):
+        with pytest.raises(ActiveADError, match=r"--traffic must be between 0.25 and 4.0 .*got"):
+            build_pool(str(tmp_path / "t"), clips=1, progress=False, traffic=bad)
+    assert not os.path.exists(tmp_path / "t")
+
+
+def test_traffic_multiplies_the_demand(built, tmp_path):
+    """The same seed with twice the demand: the same runs, more agents around the ego, recorded."""
+    out, base = built
+    dense = str(tmp_path / "dense")
+    s = build_pool(dense, clips=CLIPS, seed=3, workers=2, progress=False, traffic=2.0)
+    assert s["traffic"] == 2.0 and base["traffic"] == 1.0
+    assert s["annotations"] > base["annotations"]
+    with open(os.path.join(dense, ".complete")) as f:
+        assert "traffic=2" in f.read()
+    with open(os.path.join(out, ".complete")) as f:
+        assert "traffic" not in f.read()

@@ -35,6 +35,7 @@ def test_each_row_sees_only_its_columns():
     torch.manual_seed(0)
     ego, A, M = torch.randn(4, 6), torch.randn(4, 5, H.AGENT_DIM), torch.ones(4, 5, dtype=torch.bool)
     for model, seen in (("gt-boxes", H.VELOCITY.start), ("gt-boxes+velocity", H.FUTURE.start),
+                        (H.PAST_MODEL, H.FUTURE.start),
                         ("det-boxes", H.VELOCITY.start), ("gt-boxes+futures", H.AGENT_DIM)):
         net = H.make_net(model)
         hidden, visible = A.clone(), A.clone()
@@ -44,3 +45,32 @@ def test_each_row_sees_only_its_columns():
         assert not torch.allclose(net(ego, A, M), net(ego, visible, M)), model
     net = H.make_net("ego")
     assert torch.allclose(net(ego, A, M), net(ego, A + 1, M))       # the ego row reads no agent
+
+
+def test_past_velocity_is_the_global_displacement_in_the_current_ego_frame(pool):
+    ids = list(pool.clip_ids)
+    labels = Oracle(pool).reveal(ids)
+    rows = pool.frame_rows(ids)
+    lrows = labels.rows_for_tokens(pool.frames["sample_token"].to_numpy(dtype=str)[rows])
+    v = H.past_velocity(pool, labels, rows, lrows)
+    X, Y, W = (pool.frames[c].to_numpy()[rows] for c in ("x", "y", "yaw"))
+
+    def to_global(i, xy):
+        c, s = np.cos(W[i]), np.sin(W[i])
+        return np.array([X[i] + c * xy[0] - s * xy[1], Y[i] + s * xy[0] + c * xy[1]])
+
+    checked = 0
+    for i in range(1, len(rows)):
+        cur = range(labels.offsets[lrows[i]], labels.offsets[lrows[i] + 1])
+        prev = {labels.instance[b]: b for b in range(labels.offsets[lrows[i - 1]], labels.offsets[lrows[i - 1] + 1])}
+        same_clip = pool.frames["clip_id"].to_numpy()[rows[i]] == pool.frames["clip_id"].to_numpy()[rows[i - 1]]
+        for a in cur:
+            b = prev.get(labels.instance[a]) if same_clip else None
+            if b is None:
+                np.testing.assert_array_equal(v[a], 0.0)
+                continue
+            d = (to_global(i, labels.xy[a]) - to_global(i - 1, labels.xy[b])) / 0.5     # global m/s
+            c, s = np.cos(W[i]), np.sin(W[i])
+            np.testing.assert_allclose(v[a], [c * d[0] + s * d[1], -s * d[0] + c * d[1]], atol=1e-9)
+            checked += 1
+    assert checked > 0

@@ -85,6 +85,15 @@ def test_default_plan_has_the_nuscenes_mix_and_separate_runs_per_split():
     assert plan_runs(1000, seed=0) == plans and plan_runs(1000, seed=1) != plans
 
 
+def test_traffic_scales_the_demand_only():
+    base, dense = plan_runs(1000, seed=0), plan_runs(1000, seed=0, traffic=2.0)
+    assert all(p.traffic == 1.0 for p in base) and all(p.traffic == 2.0 for p in dense)
+    assert [(p.split, p.condition, p.seed, p.clips) for p in dense] == [(p.split, p.condition, p.seed, p.clips) for p in base]
+    for bad in (0.0, 0.1, 5.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="traffic"):
+            plan_runs(10, traffic=bad)
+
+
 def test_rain_and_night_drive_slower_with_longer_headways():
     ds, dr, ns, nr = (CONDITIONS[k] for k in ("DS", "DR", "NS", "NR"))
     for c in (dr, ns, nr):

@@ -37,34 +37,11 @@ MODELS = {"det-boxes": "dA", "det-boxes+velocity": "dA", "det-boxes+true-velocit
           "det-boxes+past-velocity": "qA"}
 
 
-def past_velocity(pool, labels, rows: np.ndarray, lrows: np.ndarray) -> np.ndarray:
-    """(A, 2) m/s, current ego frame: each annotation's displacement from the same instance's
-    annotation on the previous key frame of its clip / 0.5 s; 0 where there is none."""
-    X, Y, W = (pool.frames[c].to_numpy()[rows] for c in ("x", "y", "yaw"))
-    clip = pool.frames["clip_id"].to_numpy()[rows]
-    fidx = pool.frames["frame_idx"].to_numpy()[rows]
-    v = np.zeros((len(labels.xy), 2))
-    for i in range(1, len(rows)):
-        if clip[i] != clip[i - 1] or fidx[i] != fidx[i - 1] + 1:
-            continue
-        ps, pe = labels.offsets[lrows[i - 1]], labels.offsets[lrows[i - 1] + 1]
-        prev = {x: ps + k for k, x in enumerate(labels.instance[ps:pe])}
-        c0, s0, c1, s1 = np.cos(W[i - 1]), np.sin(W[i - 1]), np.cos(W[i]), np.sin(W[i])
-        for a in range(labels.offsets[lrows[i]], labels.offsets[lrows[i] + 1]):
-            b = prev.get(labels.instance[a])
-            if b is None:
-                continue
-            gx = c0 * labels.xy[b, 0] - s0 * labels.xy[b, 1] + X[i - 1] - X[i]
-            gy = s0 * labels.xy[b, 0] + c0 * labels.xy[b, 1] + Y[i - 1] - Y[i]
-            v[a] = (labels.xy[a] - (c1 * gx + s1 * gy, -s1 * gx + c1 * gy)) / 0.5
-    return v
-
-
 def data(pool, oracle, out, split: str) -> dict:
     d = H.split_data(pool, oracle, split, N)
     labels = d["labels"]
     lrows = labels.rows_for_tokens(pool.frames["sample_token"].to_numpy(dtype=str)[d["rows"]])
-    past = past_velocity(pool, labels, d["rows"], lrows)
+    past = H.past_velocity(pool, labels, d["rows"], lrows)
     d["dA"], d["dM"] = H.detection_features(out, N)
     gA, qA = d["dA"].copy(), d["dA"].copy()
     for i in range(out.n_frames):
