@@ -206,3 +206,8 @@ def test_traffic_multiplies_the_demand(built, tmp_path):
         assert "traffic=2" in f.read()
     with open(os.path.join(out, ".complete")) as f:
         assert "traffic" not in f.read()
+    from curation.cli.pool_cmds import format_info
+    from curation.pool import load_pool
+
+    assert "; simulated: seed 3, traffic 2×" in format_info(load_pool(dense, VERSION, progress=False)).splitlines()[0]
+    assert "; simulated: seed 3, traffic 1×" in format_info(load_pool(out, VERSION, progress=False)).splitlines()[0]
