@@ -18,13 +18,15 @@ def build_sim(
     version: Annotated[str, typer.Option("--version", help="Table folder name.")] = "v1.0-sim",
     traffic: Annotated[float, typer.Option("--traffic", help="Multiplier of every condition's vehicle and person "
                                            "rates (1.0: the default pool's demand).")] = 1.0,
+    azimuths: Annotated[int, typer.Option("--azimuths", help="LiDAR columns per ring, 32 rings (180: the default "
+                                          "pool's 2°; an HDL-32E has about 1,080).")] = 180,
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
 ):
     """Build a simulated pool: SUMO traffic, LiDAR sweeps, the 13 nuScenes tables, CAN bus, maps."""
     from curation.sim import build_pool
 
     s = build_pool(out, clips=clips, seed=seed, workers=workers, progress=progress, version=version,
-                   traffic=traffic)
+                   traffic=traffic, azimuths=azimuths)
     typer.echo(f"wrote {s['clips']} clips ({', '.join(f'{k} {v}' for k, v in s['splits'].items())}) to "
                f"{s['dataroot']}/{s['version']}: {s['annotations']} boxes, {s['lidar_points'] / 1e6:.1f} M LiDAR "
                f"points, {s['bytes'] / 1e9:.2f} GB, {s['seconds']:.0f} s")

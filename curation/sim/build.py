@@ -13,6 +13,7 @@ import numpy as np
 
 from curation.errors import ActiveADError
 from curation.sim.conditions import SPLITS, TRAFFIC_RANGE, plan_runs
+from curation.sim.lidar import DEFAULT_AZIMUTHS
 from curation.sim.town import LOCATIONS, Town, build_town, drivable_mask, lane_shapes
 
 T0_US = 1_700_000_000_000_000   # the first clip's first key frame, µs (fixed: no wall clock)
@@ -21,6 +22,7 @@ RENDER_CHUNK = 8                # clips per LiDAR task
 MAP_RESOLUTION = 0.1            # m per pixel of the drivable mask (the devkit's MapMask default)
 LANES_FORMAT = "activead.lanes/v1"
 SIM_RECORD = "sim_clips.json"   # the simulator's own record of each clip (provenance, tests)
+AZIMUTH_RANGE = (36, 2160)      # allowed LiDAR columns per ring (10° to 1/6°)
 
 
 class SimError(ActiveADError):
@@ -59,15 +61,15 @@ def _render_task(clips, names, t0s, dataroot: str, seed: int, azimuths: int):
 
 
 def build_pool(out: str, clips: int = 1000, seed: int = 0, workers: int = 1, progress: bool = True,
-               version: str = "v1.0-sim", azimuths: int = 180, traffic: float = 1.0) -> dict:
+               version: str = "v1.0-sim", azimuths: int = DEFAULT_AZIMUTHS, traffic: float = 1.0) -> dict:
     """Simulate and write a nuScenes-format pool at ``out/<version>/``.
 
     Writes the 13 tables, ``samples/LIDAR_TOP/*.pcd.bin``, ``can_bus/<scene>_pose.json`` (50 Hz),
     ``maps/*.png`` (drivable mask, 0.1 m per pixel), ``<version>/splits.json`` and the lane centre
     lines ``<version>/lanes.json`` (see :mod:`curation.sim`). ``traffic`` multiplies every
-    condition's vehicle and person rates (1.0 is the default pool; the completion marker records any
-    other). Returns a summary: clips per split and condition, annotations, LiDAR points, bytes on
-    disk, seconds.
+    condition's vehicle and person rates and ``azimuths`` is the LiDAR's columns per ring (1.0 and
+    180 are the default pool; the completion marker records any other). Returns a summary: clips
+    per split and condition, annotations, LiDAR points, bytes on disk, seconds.
     """
     if not 1 <= clips <= 9999:
         raise SimError(f"--clips must be between 1 and 9999 (scene names are scene-NNNN), got {clips}")
@@ -76,7 +78,11 @@ def build_pool(out: str, clips: int = 1000, seed: int = 0, workers: int = 1, pro
     lo, hi = TRAFFIC_RANGE
     if not (np.isfinite(traffic) and lo <= traffic <= hi):
         raise SimError(f"--traffic must be between {lo} and {hi} (a multiplier of the default demand), got {traffic}")
-    params = f"clips={clips} seed={seed}" + ("" if traffic == 1.0 else f" traffic={traffic:g}")
+    if not (isinstance(azimuths, int) and AZIMUTH_RANGE[0] <= azimuths <= AZIMUTH_RANGE[1]):
+        raise SimError(f"--azimuths must be an integer between {AZIMUTH_RANGE[0]} and {AZIMUTH_RANGE[1]} "
+                       f"(LiDAR columns per ring), got {azimuths}")
+    params = (f"clips={clips} seed={seed}" + ("" if traffic == 1.0 else f" traffic={traffic:g}")
+              + ("" if azimuths == DEFAULT_AZIMUTHS else f" azimuths={azimuths}"))
     t_start = time.perf_counter()
     out = os.path.abspath(os.path.expanduser(str(out)))
     if os.path.exists(os.path.join(out, version)):
@@ -163,6 +169,7 @@ def build_pool(out: str, clips: int = 1000, seed: int = 0, workers: int = 1, pro
     summary["seconds"] = round(time.perf_counter() - t_start, 1)
     summary["runs"] = len(plans)
     summary["traffic"] = traffic
+    summary["azimuths"] = azimuths
     summary["rejected_windows"] = {k: int(sum(s.get(k, 0) for s in stats.values()))
                                    for k in ("windows", "collision", "teleport", "stopped", "valid")}
     atomic_write_text(os.path.join(out, COMPLETE_MARKER), f"{version} {params}\n")  # last

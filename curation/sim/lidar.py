@@ -19,6 +19,9 @@ SENSOR_Q = (math.cos(-math.pi / 4), 0.0, 0.0, math.sin(-math.pi / 4))  # wxyz: x
 GROUND, NOTHING = -1, -2
 
 
+DEFAULT_AZIMUTHS = 180  # columns per ring (2°) of the default pool; an HDL-32E has about 1,080
+
+
 @dataclass(frozen=True)
 class LidarSpec:
     """Beam pattern and sensor model: a 32-ring sensor (HDL-32E elevations) at ``azimuths`` columns.
@@ -30,7 +33,7 @@ class LidarSpec:
     rings: int = 32
     elev_min_deg: float = -30.67
     elev_max_deg: float = 10.67
-    azimuths: int = 180
+    azimuths: int = DEFAULT_AZIMUTHS
     range_m: float = 70.0
     min_range_m: float = 1.0
     range_noise_m: float = 0.02

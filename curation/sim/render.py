@@ -13,7 +13,7 @@ import numpy as np
 
 from curation.io import atomic_write_bytes
 from curation.sim.conditions import CONDITIONS
-from curation.sim.lidar import LidarSpec, sensor_origin, sweep
+from curation.sim.lidar import DEFAULT_AZIMUTHS, LidarSpec, sensor_origin, sweep
 from curation.sim.town import PARKED_SIZES, Town
 from curation.sim.traffic import CLASSES, RADIUS_M, SimClip
 
@@ -23,7 +23,7 @@ BUILDING_INTENSITY = 35.0
 EGO_BACK_M = 0.5  # the ego origin sits this far behind the ego box centre (VAD's ego box offset)
 
 
-def lidar_spec(condition: str, azimuths: int = 180) -> LidarSpec:
+def lidar_spec(condition: str, azimuths: int = DEFAULT_AZIMUTHS) -> LidarSpec:
     c = CONDITIONS[condition]
     return LidarSpec(azimuths=azimuths, range_m=c.lidar_range, range_noise_m=c.range_noise,
                      dropout=c.dropout, spurious=c.spurious)
@@ -80,7 +80,7 @@ def add_parked(clip: SimClip, town: Town):
 
 
 def render_clip(clip: SimClip, town: Town, dataroot: str, name: str, timestamps_us: np.ndarray,
-                seed: int, azimuths: int = 180) -> RenderedClip:
+                seed: int, azimuths: int = DEFAULT_AZIMUTHS) -> RenderedClip:
     """Cast and write the clip's key-frame sweeps; count the returns on each annotated box."""
     cls, size, parked, frame, agent, obs = add_parked(clip, town)
     spec = lidar_spec(clip.condition, azimuths)

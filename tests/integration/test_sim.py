@@ -192,22 +192,29 @@ def test_bad_arguments_are_domain_errors(tmp_path, built):
     for bad in (0.0, 9.0, float("nan")):
         with pytest.raises(ActiveADError, match=r"--traffic must be between 0.25 and 4.0 .*got"):
             build_pool(str(tmp_path / "t"), clips=1, progress=False, traffic=bad)
+    for bad in (10, 5000):
+        with pytest.raises(ActiveADError, match=r"--azimuths must be an integer between 36 and 2160 .*got"):
+            build_pool(str(tmp_path / "t"), clips=1, progress=False, azimuths=bad)
     assert not os.path.exists(tmp_path / "t")
 
 
-def test_traffic_multiplies_the_demand(built, tmp_path):
-    """The same seed with twice the demand: the same runs, more agents around the ego, recorded."""
+def test_traffic_and_azimuths(built, tmp_path):
+    """The same seed with twice the demand and twice the LiDAR columns: the same runs, more agents
+    around the ego, more returns per sweep, both recorded."""
     out, base = built
     dense = str(tmp_path / "dense")
-    s = build_pool(dense, clips=CLIPS, seed=3, workers=2, progress=False, traffic=2.0)
-    assert s["traffic"] == 2.0 and base["traffic"] == 1.0
+    s = build_pool(dense, clips=CLIPS, seed=3, workers=2, progress=False, traffic=2.0, azimuths=360)
+    assert (s["traffic"], s["azimuths"], base["traffic"], base["azimuths"]) == (2.0, 360, 1.0, 180)
     assert s["annotations"] > base["annotations"]
+    assert s["lidar_points"] / s["clips"] > 1.5 * base["lidar_points"] / base["clips"]
     with open(os.path.join(dense, ".complete")) as f:
-        assert "traffic=2" in f.read()
+        assert f.read().split()[-2:] == ["traffic=2", "azimuths=360"]
     with open(os.path.join(out, ".complete")) as f:
         assert "traffic" not in f.read()
     from curation.cli.pool_cmds import format_info
     from curation.pool import load_pool
 
-    assert "; simulated: seed 3, traffic 2×" in format_info(load_pool(dense, VERSION, progress=False)).splitlines()[0]
-    assert "; simulated: seed 3, traffic 1×" in format_info(load_pool(out, VERSION, progress=False)).splitlines()[0]
+    first = format_info(load_pool(dense, VERSION, progress=False)).splitlines()[0]
+    assert first.endswith("; simulated: seed 3, traffic 2×, 360 LiDAR azimuths")
+    first = format_info(load_pool(out, VERSION, progress=False)).splitlines()[0]
+    assert first.endswith("; simulated: seed 3, traffic 1×, 180 LiDAR azimuths")

@@ -35,8 +35,8 @@ def test_the_build_marker_is_read_as_plain_words_only(tmp_path):
     assert sim_build_params(str(tmp_path)) == {}                                  # not a simulated pool
     marker.write_text("v1.0-sim clips=1000 seed=0\n")
     assert sim_build_params(str(tmp_path)) == {"clips": "1000", "seed": "0"}
-    marker.write_text("v1.0-sim clips=1000 seed=0 traffic=1.5\n")
-    assert sim_build_params(str(tmp_path))["traffic"] == "1.5"
+    marker.write_text("v1.0-sim clips=1000 seed=0 traffic=1.5 azimuths=720\n")
+    assert sim_build_params(str(tmp_path)) == {"clips": "1000", "seed": "0", "traffic": "1.5", "azimuths": "720"}
     for junk in ("", "x", "v clips=<b>9</b> seed=0 traffic=1e99 evil=1", "v traffic=1.2.3 seed=-1"):
         marker.write_text(junk)
         assert set(sim_build_params(str(tmp_path))) <= {"clips", "seed"}
