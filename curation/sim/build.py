@@ -12,7 +12,7 @@ from multiprocessing import get_context
 import numpy as np
 
 from curation.errors import ActiveADError
-from curation.sim.conditions import SPLITS, TRAFFIC_RANGE, plan_runs
+from curation.sim.conditions import SPLITS, plan_runs
 from curation.sim.lidar import DEFAULT_AZIMUTHS
 from curation.sim.town import LOCATIONS, Town, build_town, drivable_mask, lane_shapes
 
@@ -75,9 +75,10 @@ def build_pool(out: str, clips: int = 1000, seed: int = 0, workers: int = 1, pro
         raise SimError(f"--clips must be between 1 and 9999 (scene names are scene-NNNN), got {clips}")
     if workers < 1:
         raise SimError(f"--workers must be >= 1, got {workers}")
-    lo, hi = TRAFFIC_RANGE
-    if not (np.isfinite(traffic) and lo <= traffic <= hi):
-        raise SimError(f"--traffic must be between {lo} and {hi} (a multiplier of the default demand), got {traffic}")
+    try:
+        plans = plan_runs(clips, seed, traffic=traffic)  # pure: it checks the traffic before anything is written
+    except ValueError as e:
+        raise SimError(f"--{e}") from None
     if not (isinstance(azimuths, int) and AZIMUTH_RANGE[0] <= azimuths <= AZIMUTH_RANGE[1]):
         raise SimError(f"--azimuths must be an integer between {AZIMUTH_RANGE[0]} and {AZIMUTH_RANGE[1]} "
                        f"(LiDAR columns per ring), got {azimuths}")
@@ -94,7 +95,6 @@ def build_pool(out: str, clips: int = 1000, seed: int = 0, workers: int = 1, pro
     # the reader refuses a folder that holds this but not the completion marker (a killed build)
     atomic_write_text(os.path.join(out, BUILD_STARTED), f"activead pool build-sim {version} {params}: "
                                                         f"complete once {COMPLETE_MARKER} exists\n")
-    plans = plan_runs(clips, seed, traffic=traffic)
     offsets = np.concatenate([[0], np.cumsum([p.clips for p in plans])])
     names = [f"scene-{g + 1:04d}" for g in range(clips)]
     t0s = [T0_US + g * CLIP_GAP_US for g in range(clips)]

@@ -84,7 +84,8 @@ def plan_runs(clips: int, seed: int = 0, max_clips_per_run: int = 90, traffic: f
     if clips < 1:
         raise ValueError(f"clips must be >= 1, got {clips}")
     if not (math.isfinite(traffic) and TRAFFIC_RANGE[0] <= traffic <= TRAFFIC_RANGE[1]):
-        raise ValueError(f"traffic must be between {TRAFFIC_RANGE[0]} and {TRAFFIC_RANGE[1]}, got {traffic}")
+        raise ValueError(f"traffic must be between {TRAFFIC_RANGE[0]} and {TRAFFIC_RANGE[1]} (a multiplier of the "
+                         f"default demand), got {traffic}")
     n_towns = len(LOCATIONS)
     plans = []
     names = list(CONDITIONS)
