@@ -19,8 +19,11 @@ once (fit seed = seed) and is evaluated on every ``--eval-splits`` split; the JS
 is rewritten atomically after every training, and rows already in it are skipped (run it in parts,
 or again after an interruption). ``--curve-*`` trains agent-bev for exactly N optimiser steps
 (``min_steps`` = N, one epoch) per budget and records val L2 / collision against N under "curve":
-the measurement behind agent-bev's ``min_steps`` floor. Prints each training's time and inference
-frames/s, and at the end the table.
+the measurement behind agent-bev's ``min_steps`` floor. ``--history-step S`` gives the learned
+planners ``history_step_s = S`` (their BEV's history planes from the sweeps between key frames, on a
+pool that has them: ``pool build-sim --sweeps``); rows record it and are keyed by it. ``--save-dir``
+writes each trained planner's checkpoint (for ``bench/velocity.py``). Prints each training's time
+and inference frames/s, and at the end the table.
 """
 
 from __future__ import annotations
@@ -122,6 +125,8 @@ def run_one(pool, name: str, budget: float, seed: int, splits: list[str], args, 
         params.setdefault("epochs", args.epochs)
     if reg in LEARNED_EPOCHS and args.min_steps is not None:
         params.setdefault("min_steps", args.min_steps)
+    if reg in LEARNED_EPOCHS and getattr(args, "history_step", None):
+        params.setdefault("history_step_s", args.history_step)
     if reg != "constant-velocity" and args.device:
         params["device"] = args.device
     planner = get_planner(reg, **params)
@@ -147,13 +152,14 @@ def run_one(pool, name: str, budget: float, seed: int, splits: list[str], args, 
                      "eval_split": sp_name, **metric_row(res), "train_s": round(train_s, 1),
                      "steps": int(hist[-1]["steps"]) if hist and "steps" in hist[-1] else None,
                      "infer_fps": round(o.n_frames / max(dt, 1e-9), 1), "clips": len(ids), "paid": oracle.cost,
-                     "min_steps": getattr(cfg, "min_steps", None), "epochs": getattr(cfg, "epochs", None)})
+                     "min_steps": getattr(cfg, "min_steps", None), "epochs": getattr(cfg, "epochs", None),
+                     "history_step_s": float(getattr(cfg, "history_step_s", 0.0))})
     return rows, fitted
 
 
 def row_key(r: dict) -> tuple:
     return (r["planner"], bool(r["labels"]), bool(r.get("plan_unlabeled", False)), float(r["budget"]),
-            int(r["seed"]), r["eval_split"])
+            int(r["seed"]), r["eval_split"], float(r.get("history_step_s", 0.0)))
 
 
 def print_table(rows: list[dict]) -> None:
@@ -198,6 +204,10 @@ def main() -> None:
     ap.add_argument("--eval-splits", default="val,test")
     ap.add_argument("--epochs", type=int, help="lidar-bev / agent-bev epochs (default: each planner's)")
     ap.add_argument("--min-steps", type=int, help="lidar-bev / agent-bev optimiser-step floor (default: each planner's)")
+    ap.add_argument("--history-step", type=float, help="lidar-bev / motion-bev: the BEV's history planes show the "
+                    "LiDAR sweeps nearest to t - k x this many s (a pool with sweeps between its key frames)")
+    ap.add_argument("--save-dir", help="write each trained planner's checkpoint here "
+                    "(<planner>-b<budget>-s<seed>[-h<history step>].ckpt; for bench/velocity.py)")
     ap.add_argument("--device", choices=("auto", "cpu", "cuda"), help="planner device (default: auto)")
     ap.add_argument("--curve-budgets", default="", help="learning curve: budgets to train agent-bev at")
     ap.add_argument("--curve-steps", default="", help="learning curve: optimiser steps per training")
@@ -216,6 +226,8 @@ def main() -> None:
     bad = [s for s in parse_list(args.eval_splits) if s not in ("val", "test")]
     if bad:
         raise ActiveADError(f"--eval-splits: unknown split {bad[0]!r} (val, test)")
+    if args.history_step is not None and not 0 <= args.history_step <= 10:
+        raise ActiveADError(f"--history-step: {args.history_step:g} is not a number of seconds in [0, 10]")
 
     import torch
 
@@ -243,10 +255,15 @@ def main() -> None:
             reg, params = VARIANTS[name]
             labels = reg in LEARNED_EPOCHS and params.get("labels", True)
             free = bool(params.get("plan_unlabeled", False))
+            step = float(args.history_step or 0.0) if reg in LEARNED_EPOCHS else 0.0
             for seed in seeds:
-                if all((reg, labels, free, budget, seed, s) in have for s in splits):
+                if all((reg, labels, free, budget, seed, s, step) in have for s in splits):
                     continue
-                rows, _ = run_one(pool, name, budget, seed, splits, args)
+                rows, fitted = run_one(pool, name, budget, seed, splits, args)
+                if args.save_dir and hasattr(fitted, "save"):
+                    os.makedirs(args.save_dir, exist_ok=True)
+                    fitted.save(os.path.join(args.save_dir, f"{name}-b{budget:g}-s{seed}"
+                                             + (f"-h{step:g}" if step else "") + ".ckpt"))
                 data["rows"] = [r for r in data["rows"] if row_key(r) not in {row_key(x) for x in rows}] + rows
                 have |= {row_key(r) for r in rows}
                 write_results(args.out, data)

@@ -5,7 +5,10 @@ current ego frame (x forward, y left), on a square grid (default 64 m × 64 m at
 cell [i, j] covers x = -32 + 0.5 i .., y = -32 + 0.5 j ..). Eight bit planes per cell (one byte):
 bits 0-3 the current sweep in height bins z < 0.3, 0.3-1, 1-2, >= 2 m (ego frame); bit 4 density
 (>= 3 returns); bit 5 intensity (a return above the sweep's 75th percentile); bits 6, 7 the
-previous and the one-before sweeps above 0.3 m. The cache lives in
+previous and the one-before sweeps above 0.3 m: the two previous key frames, or with
+``history_step_s`` > 0 the LiDAR sweeps (key frames or the sweeps between them, nuScenes'
+``sweeps/``) nearest to t - step and t - 2 step, each within half a step of it (else the plane is
+empty), moved by their own ego poses. The cache lives in
 ``activead_home()/cache/bev-<hash of dataroot, version, grid>/<clip id>.npy``, (n_frames, H, W), beside
 ``<clip id>.sig``, a digest of the clip's sweep files (path, size, mtime): a changed sweep is re-read.
 A clip id outside the nuScenes alphabet is hashed into the file name.
@@ -38,6 +41,7 @@ class BEVConfig:
     half_range: float = 32.0   # m, the grid spans [-half_range, half_range) in x and y
     resolution: float = 0.5    # m per cell
     history: int = 2           # previous key frames stacked
+    history_step_s: float = 0.0  # > 0: the history planes hold the sweeps nearest to t - k × this (s)
 
     @property
     def size(self) -> int:
@@ -81,42 +85,108 @@ def unpack(bev: np.ndarray) -> np.ndarray:
     return bits.astype(np.float32)
 
 
-def clip_bev(pool: Pool, clip_id: str, cfg: BEVConfig) -> np.ndarray:
-    """(n_frames, H, W) uint8 of one clip, computed from its sweeps."""
+@dataclass(frozen=True)
+class _Sweeps:
+    """A clip's LiDAR sweeps in time order: the key frames and, where asked, those between them.
+    path (S,), token (S,) for messages (a key frame's sample token, a sweep's sample_data token), ts (S,) µs, pose (S, 3) x, y, yaw, cal_t (S, 3), cal_q (S, 4),
+    key (S,) the key frame's row in the clip, -1 for a sweep between key frames."""
+    path: np.ndarray
+    token: np.ndarray
+    ts: np.ndarray
+    pose: np.ndarray
+    cal_t: np.ndarray
+    cal_q: np.ndarray
+    key: np.ndarray
+
+
+def _clip_sweeps(pool: Pool, clip_id: str, between: bool) -> _Sweeps:
     rows = pool.frame_rows([clip_id])
     fr = pool.frames
+    path = fr["lidar_path"].to_numpy()[rows].astype(object)
+    token = fr["sample_token"].to_numpy()[rows].astype(object)
+    ts = fr["timestamp_us"].to_numpy(np.int64)[rows]
+    pose = np.column_stack([fr[c].to_numpy(np.float64)[rows] for c in ("x", "y", "yaw")])
+    cal_t, cal_q = pool.lidar2ego_translation[rows], pool.lidar2ego_rotation[rows]
+    key = np.arange(len(rows))
+    if between:
+        from curation.pool.nuscenes import load_lidar_sweeps
+        sw = load_lidar_sweeps(pool.source.dataroot, pool.source.version)
+        m = sw.rows_of(token)
+        path = np.concatenate([path, sw.lidar_path[m]])
+        token = np.concatenate([token, sw.token[m]])
+        ts = np.concatenate([ts, sw.timestamp_us[m]])
+        pose = np.concatenate([pose, sw.pose[m]])
+        cal_t = np.concatenate([cal_t, sw.lidar2ego_translation[m]])
+        cal_q = np.concatenate([cal_q, sw.lidar2ego_rotation[m]])
+        key = np.concatenate([key, np.full(len(m), -1)])
+        o = np.lexsort((key < 0, ts))  # time order; a key frame before a sweep of the same time
+        path, token, ts, pose, cal_t, cal_q, key = (a[o] for a in (path, token, ts, pose, cal_t, cal_q, key))
+    return _Sweeps(path, token, ts, pose, cal_t, cal_q, key)
+
+
+def history_sources(sw: _Sweeps, cfg: BEVConfig) -> np.ndarray:
+    """(n_key, history) int: the sweep (index into ``sw``) each key frame's history plane k + 1
+    shows, -1 for none. Without ``history_step_s``: the k + 1-th previous key frame; with it: the
+    earlier sweep nearest to t - (k + 1) × step, if within step / 2 of it."""
+    kf = np.flatnonzero(sw.key >= 0)
+    out = np.full((len(kf), cfg.history), -1, dtype=np.int64)
+    for i, s in enumerate(kf):
+        for k in range(cfg.history):
+            if cfg.history_step_s <= 0:
+                if i - k - 1 >= 0:
+                    out[i, k] = kf[i - k - 1]
+                continue
+            target = sw.ts[s] - (k + 1) * cfg.history_step_s * 1e6
+            cand = np.flatnonzero(sw.ts[:s] < sw.ts[s])
+            if len(cand):
+                j = cand[np.argmin(np.abs(sw.ts[cand] - target))]
+                if abs(sw.ts[j] - target) <= cfg.history_step_s * 1e6 / 2:
+                    out[i, k] = j
+    return out
+
+
+def clip_bev(pool: Pool, clip_id: str, cfg: BEVConfig) -> np.ndarray:
+    """(n_frames, H, W) uint8 of one clip, computed from its sweeps."""
+    sw = _clip_sweeps(pool, clip_id, cfg.history_step_s > 0)
+    src = history_sources(sw, cfg)
     root = pool.source.dataroot
-    ego = []
-    for r in rows:
-        rel = fr["lidar_path"].iat[r]
-        if not rel:
-            raise PoolError("key frame has no LIDAR_TOP file", path=root, token=fr["sample_token"].iat[r],
-                            field="lidar_path")
-        pts = read_sweep(resolve_inside(root, rel, token=fr["sample_token"].iat[r], field="lidar_path"))
-        R = quat_matrix(pool.lidar2ego_rotation[r])
-        xyz = pts[:, :3].astype(np.float64) @ R.T + pool.lidar2ego_translation[r]
-        ego.append(np.c_[xyz, pts[:, 3]])
-    gx, gy, gyaw = (fr[c].to_numpy(np.float64)[rows] for c in ("x", "y", "yaw"))
-    out = np.zeros((len(rows), cfg.size, cfg.size), dtype=np.uint8)
-    for i in range(len(rows)):
-        sweeps = [ego[i]]
-        for k in range(1, cfg.history + 1):
-            j = i - k
+    ego: dict[int, np.ndarray] = {}
+
+    def points(j: int) -> np.ndarray:
+        """Sweep j's returns (N, 4) x, y, z, intensity in its own ego frame, read once."""
+        if j not in ego:
+            rel = sw.path[j]
+            if not rel:
+                raise PoolError("key frame has no LIDAR_TOP file", path=root, token=sw.token[j], field="lidar_path")
+            pts = read_sweep(resolve_inside(root, rel, token=sw.token[j], field="lidar_path"))
+            xyz = pts[:, :3].astype(np.float64) @ quat_matrix(sw.cal_q[j]).T + sw.cal_t[j]
+            ego[j] = np.c_[xyz, pts[:, 3]]
+        return ego[j]
+
+    kf = np.flatnonzero(sw.key >= 0)
+    gx, gy, gyaw = sw.pose[:, 0], sw.pose[:, 1], sw.pose[:, 2]
+    out = np.zeros((len(kf), cfg.size, cfg.size), dtype=np.uint8)
+    for i, s in enumerate(kf):
+        sweeps = [points(s)]
+        for j in src[i]:
             if j < 0:
                 sweeps.append(np.zeros((0, 4)))
                 continue
-            p = ego[j]
-            c, s = np.cos(gyaw[j]), np.sin(gyaw[j])
-            wx, wy = gx[j] + c * p[:, 0] - s * p[:, 1] - gx[i], gy[j] + s * p[:, 0] + c * p[:, 1] - gy[i]
-            c2, s2 = np.cos(gyaw[i]), np.sin(gyaw[i])
+            p = points(j)
+            c, s_ = np.cos(gyaw[j]), np.sin(gyaw[j])
+            wx, wy = gx[j] + c * p[:, 0] - s_ * p[:, 1] - gx[s], gy[j] + s_ * p[:, 0] + c * p[:, 1] - gy[s]
+            c2, s2 = np.cos(gyaw[s]), np.sin(gyaw[s])
             sweeps.append(np.c_[c2 * wx + s2 * wy, -s2 * wx + c2 * wy, p[:, 2], p[:, 3]])
         out[i] = rasterize(sweeps, cfg)
     return out
 
 
 def cache_dir(pool: Pool, cfg: BEVConfig) -> str:
+    items = asdict(cfg)
+    if not items["history_step_s"]:  # the key-frame history keeps the cache folder it had before the option
+        del items["history_step_s"]
     key = hashlib.sha256(repr((os.path.abspath(pool.source.dataroot), pool.source.version,
-                               sorted(asdict(cfg).items()))).encode()).hexdigest()[:16]
+                               sorted(items.items()))).encode()).hexdigest()[:16]
     return str(activead_home() / "cache" / f"bev-{key}")
 
 
@@ -126,15 +196,14 @@ def _cache_name(clip_id: str) -> str:
     return clip_id if is_plain_token(clip_id) else "h-" + hashlib.sha256(str(clip_id).encode()).hexdigest()[:32]
 
 
-def _sweeps_signature(pool: Pool, clip_id: str) -> str:
-    """A digest of the clip's sweep files (relative path, size, mtime ns), so that a changed sweep
-    re-reads the clip. Checks each file first: inside the dataroot (symlinks resolved), a regular
+def _sweeps_signature(pool: Pool, clip_id: str, between: bool = False) -> str:
+    """A digest of the clip's sweep files (relative path, size, mtime ns; with ``between`` the sweeps
+    between its key frames too), so that a changed sweep re-reads the clip. Checks each file first: inside the dataroot (symlinks resolved), a regular
     file, a whole number of 20-byte records."""
     root = pool.source.dataroot
-    rows = pool.frame_rows([clip_id])
+    sw = _clip_sweeps(pool, clip_id, between)
     h = hashlib.sha256()
-    for rel, tok in zip(pool.frames["lidar_path"].to_numpy()[rows], pool.frames["sample_token"].to_numpy()[rows],
-                        strict=True):
+    for rel, tok in zip(sw.path, sw.token, strict=True):
         size = mtime = -1
         if rel:  # a key frame without a file fails when the clip is rasterised
             full = resolve_inside(root, rel, token=str(tok), field="lidar_path")
@@ -163,7 +232,7 @@ def load_bev(pool: Pool, clip_ids, cfg: BEVConfig, progress: bool = True) -> np.
     out = np.zeros((n, cfg.size, cfg.size), dtype=np.uint8)
     long_read = progress and len(clip_ids) >= READ_BAR_MIN_CLIPS
     check = tqdm(clip_ids, desc="BEV cache (check)", unit="clip", disable=not long_read, leave=False)
-    sigs = {c: _sweeps_signature(pool, c) for c in check}
+    sigs = {c: _sweeps_signature(pool, c, cfg.history_step_s > 0) for c in check}
 
     def fresh(c):
         stem = os.path.join(d, _cache_name(c))

@@ -66,6 +66,7 @@ class LidarBEVConfig:
     half_range: float = 32.0
     resolution: float = 0.5
     history: int = 2
+    history_step_s: float = 0.0    # > 0: the BEV's history planes hold the sweeps nearest to t - k × this (s)
     min_steps: int = 0             # optimiser steps at least (steps = max(epochs × batches, min_steps))
     labels: bool = True            # False: the plan loss only, no boxes or agent futures revealed
     plan_unlabeled: bool = False   # True: the plan loss on the unlabeled clips too (their trajectories are free)
@@ -80,17 +81,22 @@ class LidarBEVConfig:
     BOUNDS = {"epochs": (1, 100_000), "batch_size": (1, 65_536), "lr": (0, 10), "weight_decay": (0, 10),
               "plan_lr_mult": (0, 10_000), "width": (1, 256), "modes": (1, 64), "max_agents": (1, 4096),
               "frame_stride": (1, 10_000), "score_min": (0, 1), "top_k": (1, 4096), "half_range": (1, 500),
-              "resolution": (0.01, 10), "history": (0, 16), "min_steps": (0, 10_000_000), "agent_plan": (0, 256), "vel_weight": (0, 100),
+              "resolution": (0.01, 10), "history": (0, 16), "history_step_s": (0, 10), "min_steps": (0, 10_000_000), "agent_plan": (0, 256), "vel_weight": (0, 100),
               "plan_score": (0, 1),
               "BEV grid cells per side (2·half_range/resolution)":
                   (lambda c: 2 * c["half_range"] / c["resolution"], STRIDE, MAX_GRID, ("half_range", "resolution"))}
 
     def __post_init__(self):
         check_device(self.device)
+        lo, hi = self.BOUNDS["history_step_s"]
+        h = self.history_step_s
+        if isinstance(h, bool) or not (isinstance(h, (int, float)) and lo <= h <= hi):
+            raise ActiveADError(f"history_step_s must be a number of seconds in [{lo}, {hi}] (0: the "
+                                f"previous key frames), got {self.history_step_s!r}")
 
     @property
     def bev(self) -> BEVConfig:
-        return BEVConfig(self.half_range, self.resolution, self.history)
+        return BEVConfig(self.half_range, self.resolution, self.history, self.history_step_s)
 
 
 # ----------------------------------------------------------------------------- targets

@@ -20,13 +20,15 @@ def build_sim(
                                            "rates (1.0: the default pool's demand).")] = 1.0,
     azimuths: Annotated[int, typer.Option("--azimuths", help="LiDAR columns per ring, 32 rings (180: the default "
                                           "pool's 2°; an HDL-32E has about 1,080).")] = 180,
+    sweeps: Annotated[int, typer.Option("--sweeps", help="LiDAR sweeps between two key frames (0: key frames "
+                                        "only, the default pool; nuScenes has about 9).")] = 0,
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
 ):
     """Build a simulated pool: SUMO traffic, LiDAR sweeps, the 13 nuScenes tables, CAN bus, maps."""
     from curation.sim import build_pool
 
     s = build_pool(out, clips=clips, seed=seed, workers=workers, progress=progress, version=version,
-                   traffic=traffic, azimuths=azimuths)
+                   traffic=traffic, azimuths=azimuths, sweeps=sweeps)
     typer.echo(f"wrote {s['clips']} clips ({', '.join(f'{k} {v}' for k, v in s['splits'].items())}) to "
                f"{s['dataroot']}/{s['version']}: {s['annotations']} boxes, {s['lidar_points'] / 1e6:.1f} M LiDAR "
                f"points, {s['bytes'] / 1e9:.2f} GB, {s['seconds']:.0f} s")

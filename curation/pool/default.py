@@ -23,7 +23,7 @@ def default_pool_root() -> Path:
 
 def sim_build_params(dataroot: str) -> dict[str, str]:
     """What ``pool build-sim`` recorded in ``dataroot``'s completion marker (``<version> clips=N
-    seed=S [traffic=F] [azimuths=A]``) as ``{"clips": "1000", "seed": "0", ...}``; empty for any other pool, or a
+    seed=S [traffic=F] [azimuths=A] [sweeps=N]``) as ``{"clips": "1000", "seed": "0", ...}``; empty for any other pool, or a
     marker that does not read as that (it is never trusted further than printing)."""
     try:
         with open(os.path.join(str(dataroot), COMPLETE_MARKER), encoding="utf-8") as f:
@@ -31,7 +31,7 @@ def sim_build_params(dataroot: str) -> dict[str, str]:
     except (OSError, UnicodeDecodeError):
         return {}
     pairs = [w.split("=", 1) for w in words[1:] if "=" in w]
-    return {k: v for k, v in pairs if k in ("clips", "seed", "traffic", "azimuths") and v.replace(".", "", 1).isdigit()}
+    return {k: v for k, v in pairs if k in ("clips", "seed", "traffic", "azimuths", "sweeps") and v.replace(".", "", 1).isdigit()}
 
 
 def default_pool_ready() -> bool:

@@ -7,6 +7,8 @@ annotations: those are the Oracle's), plus the CAN bus ``pose`` messages where p
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import pandas as pd
@@ -340,3 +342,111 @@ def _can_pose_at(path: str, ts_us: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
     if len(utime) > 1:
         j = np.where(np.abs(utime[j - 1] - ts_us) <= np.abs(utime[j] - ts_us), j - 1, j)
     return vel[j, 0], acc[j, 0], rr[j, 2]
+
+
+@dataclass(frozen=True)
+class LidarSweeps:
+    """The LIDAR_TOP sweeps between key frames (nuScenes ``sweeps/``: non-key-frame sample_data).
+
+    token (N,) the sample_data token; sample_token (N,) the key frame each is tied to (its nearest
+    in nuScenes); timestamp_us (N,) int64; lidar_path (N,)
+    relative to the dataroot; pose (N, 3) the sweep's own ego pose x, y (global m), yaw (rad);
+    lidar2ego_translation (N, 3) m and lidar2ego_rotation (N, 4, wxyz): its calibration.
+    """
+
+    token: np.ndarray
+    sample_token: np.ndarray
+    timestamp_us: np.ndarray
+    lidar_path: np.ndarray
+    pose: np.ndarray
+    lidar2ego_translation: np.ndarray
+    lidar2ego_rotation: np.ndarray
+
+    def __post_init__(self):
+        n = len(self.token)
+        for name, shape in (("sample_token", (n,)), ("timestamp_us", (n,)), ("lidar_path", (n,)), ("pose", (n, 3)),
+                            ("lidar2ego_translation", (n, 3)), ("lidar2ego_rotation", (n, 4))):
+            if getattr(self, name).shape != shape:
+                raise ValueError(f"LidarSweeps.{name} must be {shape}, got {getattr(self, name).shape}")
+
+    @cached_property
+    def _by_sample(self) -> dict:
+        return pd.Series(np.arange(len(self.token))).groupby(self.sample_token).indices if len(self.token) else {}
+
+    def rows_of(self, sample_tokens) -> np.ndarray:
+        """(M,) int: the sweeps tied to any of ``sample_tokens``, in table order."""
+        parts = [self._by_sample[t] for t in sample_tokens if t in self._by_sample]
+        return np.sort(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
+
+
+_SWEEPS_CACHE: dict[tuple, LidarSweeps] = {}
+
+
+def load_lidar_sweeps(dataroot: str, version: str) -> LidarSweeps:
+    """Every LIDAR_TOP non-key-frame sample_data of ``<dataroot>/<version>/`` with its ego pose and
+    calibration (none is an empty set). Read once per process while the tables are unchanged; a
+    malformed record is a PoolError naming the file, token and field."""
+    root = os.path.join(os.path.abspath(os.path.expanduser(str(dataroot))), version)
+
+    def path(t: str) -> str:
+        return os.path.join(root, f"{t}.json")
+
+    def stamp(t: str):
+        try:
+            st = os.stat(path(t))
+        except OSError:
+            raise PoolError("table not found", path=path(t)) from None
+        return st.st_size, st.st_mtime_ns
+
+    key = (root, stamp("sample_data"), stamp("ego_pose"), stamp("calibrated_sensor"), stamp("sensor"))
+    if key in _SWEEPS_CACHE:
+        return _SWEEPS_CACHE[key]
+    sensors = read_small(path("sensor"), ("token", "channel"))
+    lidar_sensors = {s["token"] for s in sensors if s["channel"] == LIDAR_CHANNEL}
+    cal = {c["token"]: c for c in read_small(path("calibrated_sensor"), ("token", "sensor_token", "translation",
+                                                                            "rotation"))
+           if c["sensor_token"] in lidar_sensors}
+    cal_arr = pa.array(list(cal), type=pa.string())
+    sd = read_columns(path("sample_data"), _SAMPLE_DATA,
+                      keep=lambda t: pc.and_(pc.invert(t.column("is_key_frame")),
+                                             pc.is_in(t.column("calibrated_sensor_token"), value_set=cal_arr)),
+                      prefilter=Prefilter(flag=("is_key_frame", b"false"), tokens=("calibrated_sensor_token", list(cal))))
+    tok = sd.column("token").to_numpy(zero_copy_only=False)
+    _unique(path("sample_data"), tok)
+    files = sd.column("filename").to_numpy(zero_copy_only=False)
+    bad = unsafe_relpaths(files)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise PoolError(f"'{files[i]}' is not a path inside the dataroot (absolute, '..', NUL or backslash)",
+                        path=path("sample_data"), token=str(tok[i]), field="filename")
+    if not len(tok):
+        out = LidarSweeps(np.zeros(0, object), np.zeros(0, object), np.zeros(0, np.int64), np.zeros(0, object), np.zeros((0, 3)),
+                          np.zeros((0, 3)), np.zeros((0, 4)))
+        _SWEEPS_CACHE.clear()
+        _SWEEPS_CACHE[key] = out
+        return out
+    ego_tok = sd.column("ego_pose_token").to_numpy(zero_copy_only=False)
+    ep = read_columns(path("ego_pose"), _EGO_POSE,
+                      keep=lambda t: pc.is_in(t.column("token"), value_set=pa.array(list(ego_tok), type=pa.string())),
+                      prefilter=Prefilter(tokens=("token", ego_tok)))
+    ep_tok = ep.column("token").to_numpy(zero_copy_only=False)
+    _unique(path("ego_pose"), ep_tok)
+    _dangling(path("sample_data"), tok, "ego_pose_token", ego_tok, ep_tok)
+    ep_pos = pd.Index(ep_tok).get_indexer(pd.Index(ego_tok))
+    trans = _fixed_list(ep, "translation", 3, path("ego_pose"))[ep_pos]
+    rot = _fixed_list(ep, "rotation", 4, path("ego_pose"))[ep_pos]
+    _finite(path("ego_pose"), ego_tok, trans, "translation", MAX_EGO_TRANSLATION_M)
+    _rotations(path("ego_pose"), ego_tok, rot)
+    cal_tok = sd.column("calibrated_sensor_token").to_numpy(zero_copy_only=False)
+    cal_t = np.array([cal[c]["translation"] for c in cal_tok], dtype=np.float64).reshape(-1, 3)
+    cal_q = np.array([cal[c]["rotation"] for c in cal_tok], dtype=np.float64).reshape(-1, 4)
+    _finite(path("calibrated_sensor"), cal_tok, cal_t, "translation", MAX_SENSOR_TRANSLATION_M)
+    _rotations(path("calibrated_sensor"), cal_tok, cal_q)
+    out = LidarSweeps(token=tok.astype(object), sample_token=sd.column("sample_token").to_numpy(zero_copy_only=False).astype(object),
+                      timestamp_us=sd.column("timestamp").to_numpy(zero_copy_only=False).astype(np.int64),
+                      lidar_path=files.astype(object),
+                      pose=np.column_stack([trans[:, :2], rules.yaw_from_quaternion(rot)]).reshape(-1, 3),
+                      lidar2ego_translation=cal_t, lidar2ego_rotation=cal_q)
+    _SWEEPS_CACHE.clear()  # one dataset at a time: a benchmark reads one pool
+    _SWEEPS_CACHE[key] = out
+    return out

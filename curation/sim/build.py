@@ -23,6 +23,7 @@ MAP_RESOLUTION = 0.1            # m per pixel of the drivable mask (the devkit's
 LANES_FORMAT = "activead.lanes/v1"
 SIM_RECORD = "sim_clips.json"   # the simulator's own record of each clip (provenance, tests)
 AZIMUTH_RANGE = (36, 2160)      # allowed LiDAR columns per ring (10° to 1/6°)
+SWEEPS_MAX = 9                  # LiDAR sweeps between two key frames at most (nuScenes has about 9: 20 Hz)
 
 
 class SimError(ActiveADError):
@@ -35,40 +36,59 @@ def _town(location_index: int, seed: int) -> Town:
         return build_town(location_index, tmp, seed)
 
 
-def _sim_task(plan, workdir: str, town_seed: int, minutes=None):
-    """One SUMO run in a worker; with ``minutes`` (a queue) it puts (run index, simulated s) per minute."""
+def _exit_if_orphaned(parent: int | None) -> None:
+    """End this worker at once when the build that started it is gone (killed: its workers would
+    otherwise go on writing into a folder nobody will complete)."""
+    if parent is not None and os.getppid() != parent:
+        os._exit(1)
+
+
+def _sim_task(plan, workdir: str, town_seed: int, minutes=None, parent: int | None = None):
+    """One SUMO run in a worker; with ``minutes`` (a queue) it puts (run index, simulated s) per
+    minute. Each simulated minute it ends the worker if ``parent`` (the build's pid) is gone."""
     from curation.sim.traffic import run_plan
 
     folder = os.path.join(workdir, f"run-{plan.index:03d}")
-    report = None if minutes is None else (lambda t: minutes.put((plan.index, float(t))))
+
+    def report(t):
+        _exit_if_orphaned(parent)
+        if minutes is not None:
+            minutes.put((plan.index, float(t)))
     try:
         return run_plan(plan, folder, town_seed, report)
     finally:
         shutil.rmtree(folder, ignore_errors=True)
 
 
-def _render_task(clips, names, t0s, dataroot: str, seed: int, azimuths: int):
+def _render_task(clips, names, t0s, dataroot: str, seed: int, azimuths: int, sweeps: int = 0,
+                 parent: int | None = None):
     from curation.sim.render import render_clip
 
     towns = {}
     out = []
     for clip, name, t0 in zip(clips, names, t0s, strict=False):
+        _exit_if_orphaned(parent)
         if clip.location_index not in towns:
             towns[clip.location_index] = _town(clip.location_index, seed)
         ts = t0 + np.arange(clip.ego.shape[0], dtype=np.int64) * 500_000
-        out.append(render_clip(clip, towns[clip.location_index], dataroot, name, ts, seed, azimuths))
+        out.append(render_clip(clip, towns[clip.location_index], dataroot, name, ts, seed, azimuths, sweeps))
     return out
 
 
 def build_pool(out: str, clips: int = 1000, seed: int = 0, workers: int = 1, progress: bool = True,
-               version: str = "v1.0-sim", azimuths: int = DEFAULT_AZIMUTHS, traffic: float = 1.0) -> dict:
+               version: str = "v1.0-sim", azimuths: int = DEFAULT_AZIMUTHS, traffic: float = 1.0,
+               sweeps: int = 0) -> dict:
     """Simulate and write a nuScenes-format pool at ``out/<version>/``.
 
     Writes the 13 tables, ``samples/LIDAR_TOP/*.pcd.bin``, ``can_bus/<scene>_pose.json`` (50 Hz),
     ``maps/*.png`` (drivable mask, 0.1 m per pixel), ``<version>/splits.json`` and the lane centre
     lines ``<version>/lanes.json`` (see :mod:`curation.sim`). ``traffic`` multiplies every
     condition's vehicle and person rates and ``azimuths`` is the LiDAR's columns per ring (1.0 and
-    180 are the default pool; the completion marker records any other). Returns a summary: clips
+    180 are the default pool; the completion marker records any other). ``sweeps`` > 0 adds that many
+    LiDAR sweeps evenly between each pair of key frames (``sweeps/LIDAR_TOP/``, non-key-frame
+    ``sample_data`` with their own ego poses, as nuScenes' 20 Hz sweeps; the agents and the ego
+    moved linearly between SUMO's 0.5 s steps); the key frames stay byte for byte those of a build
+    without them. Returns a summary: clips
     per split and condition, annotations, LiDAR points, bytes on disk, seconds.
     """
     if not 1 <= clips <= 9999:
@@ -82,8 +102,12 @@ def build_pool(out: str, clips: int = 1000, seed: int = 0, workers: int = 1, pro
     if not (isinstance(azimuths, int) and AZIMUTH_RANGE[0] <= azimuths <= AZIMUTH_RANGE[1]):
         raise SimError(f"--azimuths must be an integer between {AZIMUTH_RANGE[0]} and {AZIMUTH_RANGE[1]} "
                        f"(LiDAR columns per ring), got {azimuths}")
+    if not (isinstance(sweeps, int) and not isinstance(sweeps, bool) and 0 <= sweeps <= SWEEPS_MAX):
+        raise SimError(f"--sweeps must be an integer between 0 and {SWEEPS_MAX} (LiDAR sweeps between two key "
+                       f"frames), got {sweeps}")
     params = (f"clips={clips} seed={seed}" + ("" if traffic == 1.0 else f" traffic={traffic:g}")
-              + ("" if azimuths == DEFAULT_AZIMUTHS else f" azimuths={azimuths}"))
+              + ("" if azimuths == DEFAULT_AZIMUTHS else f" azimuths={azimuths}")
+              + (f" sweeps={sweeps}" if sweeps else ""))
     t_start = time.perf_counter()
     out = os.path.abspath(os.path.expanduser(str(out)))
     if os.path.exists(os.path.join(out, version)):
@@ -128,7 +152,7 @@ def build_pool(out: str, clips: int = 1000, seed: int = 0, workers: int = 1, pro
     workdir = tempfile.mkdtemp(prefix=".sim-work-", dir=out)
     try:
         with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as ex:
-            pending = {ex.submit(_sim_task, p, workdir, seed, minutes): ("sim", p)
+            pending = {ex.submit(_sim_task, p, workdir, seed, minutes, os.getpid()): ("sim", p)
                        for p in sorted(plans, key=lambda p: (-p.clips, p.index))}
             while pending:
                 done, _ = wait(list(pending), timeout=0.5 if sim is not None else None,
@@ -151,7 +175,7 @@ def build_pool(out: str, clips: int = 1000, seed: int = 0, workers: int = 1, pro
                         for c0 in range(0, len(sim_clips), RENDER_CHUNK):
                             g = list(range(base + c0, base + min(c0 + RENDER_CHUNK, len(sim_clips))))
                             f2 = ex.submit(_render_task, sim_clips[c0:c0 + RENDER_CHUNK], [names[i] for i in g],
-                                           [t0s[i] for i in g], out, seed, azimuths)
+                                           [t0s[i] for i in g], out, seed, azimuths, sweeps, os.getpid())
                             pending[f2] = ("render", g)
                     else:
                         for g, r in zip(arg, res, strict=False):
@@ -170,6 +194,7 @@ def build_pool(out: str, clips: int = 1000, seed: int = 0, workers: int = 1, pro
     summary["runs"] = len(plans)
     summary["traffic"] = traffic
     summary["azimuths"] = azimuths
+    summary["sweeps"] = sweeps
     summary["rejected_windows"] = {k: int(sum(s.get(k, 0) for s in stats.values()))
                                    for k in ("windows", "collision", "teleport", "stopped", "valid")}
     atomic_write_text(os.path.join(out, COMPLETE_MARKER), f"{version} {params}\n")  # last

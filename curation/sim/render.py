@@ -7,7 +7,7 @@ number of LiDAR returns on every annotated box.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -35,7 +35,9 @@ class RenderedClip:
 
     agent_cls (A,), agent_size (A, 3) w, l, h, agent_parked (A,) bool; obs_frame, obs_agent (M,),
     obs (M, 4) x, y, yaw, speed; obs_pts (M,) LiDAR returns on that box; points (40,) returns per
-    sweep; lidar_files (40,) paths relative to the dataroot.
+    sweep; lidar_files (40,) paths relative to the dataroot. The sweeps between key frames (``sweeps``
+    per interval, none by default): sweep_files (S,) paths, sweep_ts (S,) int µs, sweep_pose (S, 3)
+    ego origin x, y (global m), yaw (rad), sweep_frame (S,) the key frame nearest to each.
     """
 
     sim: SimClip
@@ -48,6 +50,10 @@ class RenderedClip:
     obs_pts: np.ndarray
     points: np.ndarray
     lidar_files: list
+    sweep_files: list = field(default_factory=list)
+    sweep_ts: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    sweep_pose: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    sweep_frame: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 def ego_origin(clip: SimClip) -> tuple[np.ndarray, np.ndarray]:
@@ -79,9 +85,26 @@ def add_parked(clip: SimClip, town: Town):
             np.r_[np.zeros(a0, bool), np.ones(len(used), bool)], frame[o], agent[o], allobs[o])
 
 
+def interpolate_between(frame: np.ndarray, agent: np.ndarray, obs: np.ndarray, k: int, frac: float):
+    """The agents seen at both key frames k - 1 and k, at ``frac`` (0..1) of the way between them.
+
+    frame, agent (M,) sorted by (frame, agent); obs (M, >= 3) x, y, yaw. Returns (agent ids (A,),
+    (A, 3) x, y, yaw). SUMO moves its agents on straight segments within a step, so linear motion
+    between two 0.5 s steps is the simulator's own; yaw takes the short way round.
+    """
+    a0, a1 = frame == k - 1, frame == k
+    common, i0, i1 = np.intersect1d(agent[a0], agent[a1], assume_unique=True, return_indices=True)
+    p0, p1 = obs[a0][i0, :3], obs[a1][i1, :3]
+    dyaw = (p1[:, 2] - p0[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    xy = p0[:, :2] + frac * (p1[:, :2] - p0[:, :2])
+    return common, np.column_stack([xy, p0[:, 2] + frac * dyaw])
+
+
 def render_clip(clip: SimClip, town: Town, dataroot: str, name: str, timestamps_us: np.ndarray,
-                seed: int, azimuths: int = DEFAULT_AZIMUTHS) -> RenderedClip:
-    """Cast and write the clip's key-frame sweeps; count the returns on each annotated box."""
+                seed: int, azimuths: int = DEFAULT_AZIMUTHS, sweeps: int = 0) -> RenderedClip:
+    """Cast and write the clip's key-frame sweeps, and ``sweeps`` more evenly between each pair of
+    key frames (``sweeps/LIDAR_TOP/``, their own random stream: the key frames' bytes do not
+    depend on them); count the returns on each annotated box (key frames)."""
     cls, size, parked, frame, agent, obs = add_parked(clip, town)
     spec = lidar_spec(clip.condition, azimuths)
     rng = np.random.default_rng([seed, clip.run, clip.start_step, len(clip.ego_key), 11])
@@ -94,24 +117,51 @@ def render_clip(clip: SimClip, town: Town, dataroot: str, name: str, timestamps_
     files = []
     folder = os.path.join(dataroot, "samples", "LIDAR_TOP")
     os.makedirs(folder, exist_ok=True)
-    for k in range(clip.ego.shape[0]):
-        rows = slice(bounds[k], bounds[k + 1])
-        a = agent[rows]
-        o = obs[rows]
+
+    def cast_at(a, o, ex, ey, eyaw, r):
+        """One sweep from the ego origin (ex, ey, eyaw) with agents ``a`` at poses ``o`` (x, y, yaw)."""
         agent_boxes = np.column_stack([o[:, 0], o[:, 1], heights[a] / 2, size[a, 1], size[a, 0], heights[a], o[:, 2]])
-        origin = sensor_origin(xy[k], float(yaw[k]))
+        origin = sensor_origin(np.array([ex, ey]), eyaw)
         near_b = np.hypot(b[:, 0] - origin[0], b[:, 1] - origin[1]) <= spec.range_m + 0.5 * np.hypot(b[:, 2], b[:, 3])
         bb = b[near_b]
         bld = np.column_stack([bb[:, 0], bb[:, 1], bb[:, 4] / 2, bb[:, 2], bb[:, 3], bb[:, 4], np.zeros(len(bb))])
         boxes = np.concatenate([agent_boxes, bld])
         inten = np.concatenate([CLASS_INTENSITY[cls[a]], np.full(len(bb), BUILDING_INTENSITY)])
-        pts, counts = sweep(origin, float(yaw[k]), boxes, inten, spec, rng)
+        return sweep(origin, eyaw, boxes, inten, spec, r)
+
+    for k in range(clip.ego.shape[0]):
+        rows = slice(bounds[k], bounds[k + 1])
+        a = agent[rows]
+        pts, counts = cast_at(a, obs[rows], xy[k, 0], xy[k, 1], float(yaw[k]), rng)
         obs_pts[rows] = counts[:len(a)]
         n_points[k] = len(pts)
         rel = f"samples/LIDAR_TOP/{name}__LIDAR_TOP__{int(timestamps_us[k])}.pcd.bin"
         atomic_write_bytes(os.path.join(dataroot, rel), pts.tobytes(), bulk=True)  # sealed by the build marker
         files.append(rel)
-    return RenderedClip(clip, cls, size, parked, frame, agent, obs, obs_pts, n_points, files)
+    out = RenderedClip(clip, cls, size, parked, frame, agent, obs, obs_pts, n_points, files)
+    if sweeps:
+        srng = np.random.default_rng([seed, clip.run, clip.start_step, len(clip.ego_key), 13])
+        sfolder = os.path.join(dataroot, "sweeps", "LIDAR_TOP")
+        os.makedirs(sfolder, exist_ok=True)
+        s_ts, s_pose, s_frame = [], [], []
+        for k in range(1, clip.ego.shape[0]):
+            for s in range(1, sweeps + 1):
+                frac = s / (sweeps + 1)
+                a, o = interpolate_between(frame, agent, obs, k, frac)
+                ex, ey = xy[k - 1] + frac * (xy[k] - xy[k - 1])
+                eyaw = float(yaw[k - 1] + frac * ((yaw[k] - yaw[k - 1] + np.pi) % (2 * np.pi) - np.pi))
+                pts, _ = cast_at(a, o, ex, ey, eyaw, srng)
+                t = int(timestamps_us[k - 1]) + int(round(frac * (int(timestamps_us[k]) - int(timestamps_us[k - 1]))))
+                rel = f"sweeps/LIDAR_TOP/{name}__LIDAR_TOP__{t}.pcd.bin"
+                atomic_write_bytes(os.path.join(dataroot, rel), pts.tobytes(), bulk=True)
+                out.sweep_files.append(rel)
+                s_ts.append(t)
+                s_pose.append((ex, ey, eyaw))
+                s_frame.append(k if frac >= 0.5 else k - 1)  # nuScenes ties a sweep to its nearest key frame
+        out.sweep_ts = np.asarray(s_ts, np.int64)
+        out.sweep_pose = np.asarray(s_pose, np.float64).reshape(-1, 3)
+        out.sweep_frame = np.asarray(s_frame, np.int64)
+    return out
 
 
 def category_of(cls_index: int) -> str:

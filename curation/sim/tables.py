@@ -116,6 +116,7 @@ class SimWriter(NuScenesWriter):
         self._ann.write("[")
         self._ann_n = 0
         self._lidar_cs = ""
+        self._sweep_n = 0
 
     def add_clip(self, r: RenderedClip, name: str, log_token: str, lidar_cs: str, t0_us: int) -> dict:
         """Scene, samples, LIDAR_TOP sample_data, ego poses, instances, annotations and CAN of a clip."""
@@ -127,6 +128,17 @@ class SimWriter(NuScenesWriter):
         desc = describe(r, cmds)
         trans = np.column_stack([xy, np.zeros(n)])
         scene_tok, samples = self.add_scene(name, desc, log_token, ts, trans, quat_yaw(yaw), lidar_cs)
+        if len(r.sweep_files):  # the sweeps between key frames, each tied to its nearest key frame;
+            # their tokens come from a namespace of their own, so every other record is the same as without them
+            sq = quat_yaw(r.sweep_pose[:, 2])
+            n_main, ns = self._n, self.namespace
+            self._n, self.namespace = self._sweep_n, f"{ns}:sweeps"
+            try:
+                for j, rel in enumerate(r.sweep_files):
+                    self.add_sample_data(samples[int(r.sweep_frame[j])], lidar_cs, int(r.sweep_ts[j]),
+                                         (r.sweep_pose[j, 0], r.sweep_pose[j, 1], 0.0), sq[j], rel, False)
+            finally:
+                self._sweep_n, self._n, self.namespace = self._n, n_main, ns
         # LiDAR files were written by the renderer; the base writer named them the same way
         # instances and their annotation chains
         inst_tok = [self.add_instance(category_of(k)) for k in r.agent_cls]

@@ -34,6 +34,8 @@ CASES = [
     ("planner", ["--out", "{d}/p.json", "--budgets", "7"], "--budgets: 7 is not a fraction in (0, 1]"),
     ("planner", ["--out", "{d}/p.json", "--planners", "bogus"], "--planners: unknown 'bogus'"),
     ("planner", ["--out", "{d}/p.json", "--eval-splits", "bogus"], "--eval-splits: unknown split 'bogus'"),
+    ("planner", ["--out", "{d}/p.json", "--history-step", "-0.5"], "--history-step: -0.5 is not a number of seconds"),
+    ("planner", ["--out", "{d}/p.json", "--history-step", "nan"], "--history-step: nan is not a number of seconds"),
     ("paired", ["{d}/bench", "--strategies", "activead"], "{d}/bench/results.parquet: not a readable parquet file"),
     ("paired", [RECORD, "--strategies", "nope"], "no rows of strategy 'nope'"),
     ("paired", [RECORD, "--strategies", "activead", "--baseline", "nope"], "no rows of strategy 'nope'"),

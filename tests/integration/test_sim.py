@@ -218,3 +218,119 @@ def test_traffic_and_azimuths(built, tmp_path):
     assert first.endswith("; simulated: seed 3, traffic 2×, 360 LiDAR azimuths")
     first = format_info(load_pool(out, VERSION, progress=False)).splitlines()[0]
     assert first.endswith("; simulated: seed 3, traffic 1×, 180 LiDAR azimuths")
+
+
+def test_sweeps_between_key_frames(built, tmp_path):
+    """--sweeps 2: the same key frames byte for byte, two sweeps in every 0.5 s interval as non-key
+    sample_data on the key frames' chain (the devkit's multi-sweep reader walks it), read back by
+    load_lidar_sweeps and stacked by the BEV when its history step asks for them."""
+    out, base = built
+    sw = str(tmp_path / "sweeps")
+    s = build_pool(sw, clips=CLIPS, seed=3, workers=2, progress=False, sweeps=2)
+    assert s["sweeps"] == 2 and base["sweeps"] == 0
+    a, b = _digests(out), _digests(sw)
+    between = {k for k in b if k.startswith("sweeps/")}
+    assert len(between) == CLIPS * 39 * 2 and not any(k.startswith("sweeps/") for k in a)
+    changed = {k for k in a if a[k] != b.get(k)}
+    assert changed == {f"{VERSION}/sample_data.json", f"{VERSION}/ego_pose.json", ".complete", ".activead-build"}
+    with open(os.path.join(sw, ".complete")) as f:
+        assert f.read().split()[-1] == "sweeps=2"
+
+    from curation.cli.pool_cmds import format_info
+    from curation.pool import load_pool
+    from curation.pool.nuscenes import load_lidar_sweeps
+    from model.bev import BEVConfig, clip_bev
+
+    pool = load_pool(sw, VERSION, progress=False)
+    assert format_info(pool).splitlines()[0].endswith("180 LiDAR azimuths, 2 sweeps between key frames")
+    ls = load_lidar_sweeps(sw, VERSION)
+    assert len(ls.sample_token) == CLIPS * 39 * 2
+    fr = pool.frames.set_index("sample_token")
+    dt = fr.loc[ls.sample_token, "timestamp_us"].to_numpy() - ls.timestamp_us  # tied to the nearest key frame
+    assert set(np.unique(dt).tolist()) == {-166_667, 166_667}
+    # a sweep's ego pose lies between its key frames' (the ego moves at most ~20 m/s)
+    key_xy = fr.loc[ls.sample_token, ["x", "y"]].to_numpy()
+    assert np.hypot(*(ls.pose[:, :2] - key_xy).T).max() < 12.0
+    assert len(load_lidar_sweeps(out, VERSION).sample_token) == 0
+
+    clip = pool.clips.index[0]
+    keyed = clip_bev(pool, clip, BEVConfig())
+    assert np.array_equal(keyed, clip_bev(load_pool(out, VERSION, progress=False), clip, BEVConfig()))
+    stepped = clip_bev(pool, clip, BEVConfig(history_step_s=1 / 6))
+    assert np.array_equal(stepped & 0x3F, keyed & 0x3F)          # the current sweep's planes are the same
+    assert not np.array_equal(stepped >> 6, keyed >> 6)           # the history planes show other sweeps
+    assert not (stepped[0] >> 6).any()                            # nothing before the clip's first key frame
+
+    nus = pytest.importorskip("nuscenes.nuscenes")
+    from nuscenes.utils.data_classes import LidarPointCloud
+
+    nusc = nus.NuScenes(version=VERSION, dataroot=sw, verbose=False)
+    sample = nusc.get("sample", nusc.get("sample", nusc.scene[0]["first_sample_token"])["next"])
+    pc, times = LidarPointCloud.from_file_multisweep(nusc, sample, "LIDAR_TOP", "LIDAR_TOP", nsweeps=4)
+    assert np.allclose(np.unique(np.round(times, 3)), [0.0, 0.167, 0.333, 0.5])
+
+
+def test_bad_sweeps_is_one_line(tmp_path):
+    from curation.errors import ActiveADError
+    for bad in (-1, 10, 1.5, True):
+        with pytest.raises(ActiveADError, match=r"--sweeps must be an integer between 0 and 9 .*got"):
+            build_pool(str(tmp_path / "t"), clips=1, progress=False, sweeps=bad)
+    assert not os.path.exists(tmp_path / "t")
+
+
+def _children(pid: int) -> set[int]:
+    """The live processes whose parent is ``pid`` (from /proc)."""
+    out = set()
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid and fields[0] != "Z":
+                out.add(int(d))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads /proc")
+def test_a_killed_build_leaves_no_workers_running(tmp_path):
+    """SIGKILL to the build: its worker processes notice within a simulated minute and end, instead
+    of going on writing into the folder."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    code = (f"from curation.sim import build_pool; build_pool({str(tmp_path / 'p')!r}, clips=40, seed=5, "
+            f"workers=2, progress=False)")
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=os.path.dirname(os.path.dirname(os.path.dirname(
+        os.path.abspath(__file__)))))
+    workers: set[int] = set()
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline and len(workers) < 3:   # two workers and the resource tracker
+            workers = _children(proc.pid)
+            time.sleep(0.2)
+        assert len(workers) >= 2, "the build started no workers"
+        time.sleep(3)                                         # inside their SUMO runs
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        deadline = time.time() + 45
+        while time.time() < deadline and any(_alive(w) for w in workers):
+            time.sleep(0.5)
+        assert not any(_alive(w) for w in workers)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for w in workers:   # a failed run leaves none behind either
+            if _alive(w):
+                os.kill(w, signal.SIGKILL)
