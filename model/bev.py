@@ -88,8 +88,10 @@ def unpack(bev: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True)
 class _Sweeps:
     """A clip's LiDAR sweeps in time order: the key frames and, where asked, those between them.
-    path (S,), token (S,) for messages (a key frame's sample token, a sweep's sample_data token), ts (S,) µs, pose (S, 3) x, y, yaw, cal_t (S, 3), cal_q (S, 4),
-    key (S,) the key frame's row in the clip, -1 for a sweep between key frames."""
+
+    path (S,); token (S,) for messages (a key frame's sample token, a sweep's sample_data token);
+    ts (S,) µs; pose (S, 3) ego x, y (global m), yaw (rad); cal_t (S, 3) m and cal_q (S, 4, wxyz)
+    the LIDAR_TOP calibration; key (S,) the key frame's row in the clip, -1 between key frames."""
     path: np.ndarray
     token: np.ndarray
     ts: np.ndarray
@@ -198,8 +200,8 @@ def _cache_name(clip_id: str) -> str:
 
 def _sweeps_signature(pool: Pool, clip_id: str, between: bool = False) -> str:
     """A digest of the clip's sweep files (relative path, size, mtime ns; with ``between`` the sweeps
-    between its key frames too), so that a changed sweep re-reads the clip. Checks each file first: inside the dataroot (symlinks resolved), a regular
-    file, a whole number of 20-byte records."""
+    between its key frames too), so that a changed sweep re-reads the clip. Checks each file first:
+    inside the dataroot (symlinks resolved), a regular file, a whole number of 20-byte records."""
     root = pool.source.dataroot
     sw = _clip_sweeps(pool, clip_id, between)
     h = hashlib.sha256()

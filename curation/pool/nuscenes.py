@@ -97,6 +97,22 @@ def _rotations(path: str, tokens, q: np.ndarray, field: str = "rotation") -> Non
                         path=path, token=str(tokens[i]), field=field)
 
 
+def _check_calibration(path: str, cal_by_token: dict) -> None:
+    """Raise naming the first calibrated_sensor record whose translation is not 3 finite numbers (at
+    most MAX_SENSOR_TRANSLATION_M) or whose rotation is not a unit quaternion."""
+    for tok, c in cal_by_token.items():
+        t, q = c["translation"], c["rotation"]
+        if not isinstance(t, list) or not isinstance(q, list) or len(t) != 3 or len(q) != 4 or \
+                not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in t + q):
+            raise PoolError("translation must have 3 numbers and rotation 4", path=path, token=tok,
+                            field="translation" if not isinstance(t, list) or len(t) != 3 else "rotation")
+    if cal_by_token:
+        toks = list(cal_by_token)
+        _finite(path, toks, np.array([cal_by_token[t]["translation"] for t in toks], float), "translation",
+                MAX_SENSOR_TRANSLATION_M)
+        _rotations(path, toks, np.array([cal_by_token[t]["rotation"] for t in toks], float))
+
+
 def load_nuscenes(dataroot: str, version: str, splits_file: str | None = None,
                   tau_c: float = rules.DEFAULT_TAU_C) -> Pool:
     """Load a nuScenes-format dataset at ``<dataroot>/<version>/`` as a :class:`Pool`."""
@@ -142,17 +158,7 @@ def load_nuscenes(dataroot: str, version: str, splits_file: str | None = None,
         raise PoolError(f"no sensor with channel {LIDAR_CHANNEL}", path=path("sensor"), field="channel")
     lidar_cal = cal_df.loc[cal_df["sensor_token"].isin(lidar_sensors), "token"].to_numpy()
     cal_by_token = {c["token"]: c for c in cal if c["token"] in set(lidar_cal)}
-    for tok, c in cal_by_token.items():
-        if not isinstance(c["translation"], list) or not isinstance(c["rotation"], list) or \
-                len(c["translation"]) != 3 or len(c["rotation"]) != 4 or \
-                not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in c["translation"] + c["rotation"]):
-            raise PoolError("translation must have 3 numbers and rotation 4", path=path("calibrated_sensor"),
-                            token=tok, field="translation" if len(c["translation"]) != 3 else "rotation")
-    if cal_by_token:
-        toks = list(cal_by_token)
-        _finite(path("calibrated_sensor"), toks, np.array([cal_by_token[t]["translation"] for t in toks], float),
-                "translation", MAX_SENSOR_TRANSLATION_M)
-        _rotations(path("calibrated_sensor"), toks, np.array([cal_by_token[t]["rotation"] for t in toks], float))
+    _check_calibration(path("calibrated_sensor"), cal_by_token)
 
     # --- samples: scene membership and chain order -------------------------------------------
     _dangling(path("sample"), samples["token"].to_numpy(), "scene_token", samples["scene_token"].to_numpy(),
@@ -406,6 +412,7 @@ def load_lidar_sweeps(dataroot: str, version: str) -> LidarSweeps:
     cal = {c["token"]: c for c in read_small(path("calibrated_sensor"), ("token", "sensor_token", "translation",
                                                                             "rotation"))
            if c["sensor_token"] in lidar_sensors}
+    _check_calibration(path("calibrated_sensor"), cal)
     cal_arr = pa.array(list(cal), type=pa.string())
     sd = read_columns(path("sample_data"), _SAMPLE_DATA,
                       keep=lambda t: pc.and_(pc.invert(t.column("is_key_frame")),
@@ -440,8 +447,6 @@ def load_lidar_sweeps(dataroot: str, version: str) -> LidarSweeps:
     cal_tok = sd.column("calibrated_sensor_token").to_numpy(zero_copy_only=False)
     cal_t = np.array([cal[c]["translation"] for c in cal_tok], dtype=np.float64).reshape(-1, 3)
     cal_q = np.array([cal[c]["rotation"] for c in cal_tok], dtype=np.float64).reshape(-1, 4)
-    _finite(path("calibrated_sensor"), cal_tok, cal_t, "translation", MAX_SENSOR_TRANSLATION_M)
-    _rotations(path("calibrated_sensor"), cal_tok, cal_q)
     out = LidarSweeps(token=tok.astype(object), sample_token=sd.column("sample_token").to_numpy(zero_copy_only=False).astype(object),
                       timestamp_us=sd.column("timestamp").to_numpy(zero_copy_only=False).astype(np.int64),
                       lidar_path=files.astype(object),

@@ -203,3 +203,21 @@ def test_prefilters_select_the_same_rows_in_every_layout(dataset, tmp_path, fmt)
                        keep=lambda t: pa.compute.is_in(t.column("token"), value_set=pa.array(want)),
                        prefilter=Prefilter(tokens=("token", want)))
     assert got.column("token").to_pylist() == want
+
+
+@pytest.mark.parametrize("field, value", [("translation", 5), ("translation", [0, 0]), ("rotation", "wxyz"),
+                                          ("rotation", [1, 0, 0, 0.5])])
+def test_a_malformed_lidar_calibration_is_one_error(copy, field, value):
+    """A number, a short list or a string where the calibration's list belongs (a number used to
+    crash the check itself with a TypeError)."""
+    root, version = copy
+    sensors = json.load(open(table(root, version, "sensor")))
+    lidar = {s["token"] for s in sensors if s["channel"] == "LIDAR_TOP"}
+    recs = edit(root, version, "calibrated_sensor",
+                lambda r: next(c for c in r if c["sensor_token"] in lidar).update({field: value}))
+    bad = next(c for c in recs if c["sensor_token"] in lidar)
+    from curation.pool.nuscenes import load_lidar_sweeps
+    for load in (lambda: load_pool(root, version), lambda: load_lidar_sweeps(root, version)):
+        with pytest.raises(PoolError) as e:
+            load()
+        assert (e.value.token, e.value.field) == (bad["token"], field) and "calibrated_sensor.json" in str(e.value)
