@@ -129,7 +129,8 @@ def _clip_sweeps(pool: Pool, clip_id: str, between: bool) -> _Sweeps:
 def history_sources(sw: _Sweeps, cfg: BEVConfig) -> np.ndarray:
     """(n_key, history) int: the sweep (index into ``sw``) each key frame's history plane k + 1
     shows, -1 for none. Without ``history_step_s``: the k + 1-th previous key frame; with it: the
-    earlier sweep nearest to t - (k + 1) × step, if within step / 2 of it."""
+    earlier sweep nearest to t - (k + 1) × step, if within step / 2 of it (of two equally near, the
+    older)."""
     kf = np.flatnonzero(sw.key >= 0)
     out = np.full((len(kf), cfg.history), -1, dtype=np.int64)
     for i, s in enumerate(kf):

@@ -147,3 +147,10 @@ def test_bench_planner_keys_its_rows_by_the_history_step():
     row = {"planner": "motion-bev", "labels": True, "budget": 1.0, "seed": 0, "eval_split": "val"}
     assert P.row_key(row) == P.row_key({**row, "history_step_s": 0.0})          # rows from before the option
     assert P.row_key(row) != P.row_key({**row, "history_step_s": 0.1})
+
+
+def test_of_two_equally_near_sweeps_the_older_is_taken():
+    sw = _timeline(3, 4)                                  # sweeps every 0.1 s
+    src = history_sources(sw, BEVConfig(history=2, history_step_s=0.25))
+    s = np.flatnonzero(sw.key >= 0)[2]
+    assert ((sw.ts[s] - sw.ts[src[2]]) / 1e6).round(3).tolist() == [0.3, 0.5]   # 0.2 and 0.3 tie for 0.25
