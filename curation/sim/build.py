@@ -36,38 +36,41 @@ def _town(location_index: int, seed: int) -> Town:
         return build_town(location_index, tmp, seed)
 
 
-def _exit_if_orphaned(parent: int | None) -> None:
-    """End this worker at once when the build that started it is gone (killed: its workers would
-    otherwise go on writing into a folder nobody will complete)."""
-    if parent is not None and os.getppid() != parent:
+PARENT_POLL_S = 0.5  # how often a worker checks that the build that started it is still there
+
+
+def _watch_parent(parent: int) -> None:
+    """The workers' initializer: a daemon thread that ends the worker within PARENT_POLL_S once the
+    build that started it is gone (killed, its workers would go on writing into a folder that
+    nobody will complete)."""
+    import threading
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_S)
         os._exit(1)
 
+    threading.Thread(target=watch, name="activead-build-watch", daemon=True).start()
 
-def _sim_task(plan, workdir: str, town_seed: int, minutes=None, parent: int | None = None):
-    """One SUMO run in a worker; with ``minutes`` (a queue) it puts (run index, simulated s) per
-    minute. Each simulated minute it ends the worker if ``parent`` (the build's pid) is gone."""
+
+def _sim_task(plan, workdir: str, town_seed: int, minutes=None):
+    """One SUMO run in a worker; with ``minutes`` (a queue) it puts (run index, simulated s) per minute."""
     from curation.sim.traffic import run_plan
 
     folder = os.path.join(workdir, f"run-{plan.index:03d}")
-
-    def report(t):
-        _exit_if_orphaned(parent)
-        if minutes is not None:
-            minutes.put((plan.index, float(t)))
+    report = None if minutes is None else (lambda t: minutes.put((plan.index, float(t))))
     try:
         return run_plan(plan, folder, town_seed, report)
     finally:
         shutil.rmtree(folder, ignore_errors=True)
 
 
-def _render_task(clips, names, t0s, dataroot: str, seed: int, azimuths: int, sweeps: int = 0,
-                 parent: int | None = None):
+def _render_task(clips, names, t0s, dataroot: str, seed: int, azimuths: int, sweeps: int = 0):
     from curation.sim.render import render_clip
 
     towns = {}
     out = []
     for clip, name, t0 in zip(clips, names, t0s, strict=False):
-        _exit_if_orphaned(parent)
         if clip.location_index not in towns:
             towns[clip.location_index] = _town(clip.location_index, seed)
         ts = t0 + np.arange(clip.ego.shape[0], dtype=np.int64) * 500_000
@@ -151,8 +154,9 @@ def build_pool(out: str, clips: int = 1000, seed: int = 0, workers: int = 1, pro
     stats: dict[int, dict] = {}
     workdir = tempfile.mkdtemp(prefix=".sim-work-", dir=out)
     try:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as ex:
-            pending = {ex.submit(_sim_task, p, workdir, seed, minutes, os.getpid()): ("sim", p)
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_watch_parent,
+                                 initargs=(os.getpid(),)) as ex:
+            pending = {ex.submit(_sim_task, p, workdir, seed, minutes): ("sim", p)
                        for p in sorted(plans, key=lambda p: (-p.clips, p.index))}
             while pending:
                 done, _ = wait(list(pending), timeout=0.5 if sim is not None else None,
@@ -175,7 +179,7 @@ def build_pool(out: str, clips: int = 1000, seed: int = 0, workers: int = 1, pro
                         for c0 in range(0, len(sim_clips), RENDER_CHUNK):
                             g = list(range(base + c0, base + min(c0 + RENDER_CHUNK, len(sim_clips))))
                             f2 = ex.submit(_render_task, sim_clips[c0:c0 + RENDER_CHUNK], [names[i] for i in g],
-                                           [t0s[i] for i in g], out, seed, azimuths, sweeps, os.getpid())
+                                           [t0s[i] for i in g], out, seed, azimuths, sweeps)
                             pending[f2] = ("render", g)
                     else:
                         for g, r in zip(arg, res, strict=False):

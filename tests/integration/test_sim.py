@@ -303,8 +303,8 @@ def _alive(pid: int) -> bool:
 
 @pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads /proc")
 def test_a_killed_build_leaves_no_workers_running(tmp_path):
-    """SIGKILL to the build: its worker processes notice within a simulated minute and end, instead
-    of going on writing into the folder."""
+    """SIGKILL to the build: its worker processes notice within half a second (a watch thread each,
+    whatever the worker is doing) and end, instead of going on writing into the folder."""
     import signal
     import subprocess
     import sys
