@@ -56,12 +56,14 @@ def format_info(pool) -> str:
     from curation.sim.lidar import DEFAULT_AZIMUTHS
 
     built = sim_build_params(src.dataroot)
+    sim = ""
+    if built:
+        sim = (f"; simulated: seed {built.get('seed', '?')}, traffic {built.get('traffic', '1')}×, "
+               f"{built.get('azimuths', DEFAULT_AZIMUTHS)} LiDAR azimuths")
+        if built.get("sweeps", "0") != "0":
+            sim += f", {built['sweeps']} sweeps between key frames"
     lines = [f"pool {src.dataroot} ({src.version}){' split ' + src.split if src.split else ''}: "
-             f"{len(pool)} clips, {len(pool.frames)} key frames, τc = {pool.tau_c:g}"
-             + (f"; simulated: seed {built.get('seed', '?')}, traffic {built.get('traffic', '1')}×, "
-                f"{built.get('azimuths', DEFAULT_AZIMUTHS)} LiDAR azimuths"
-                + (f", {built['sweeps']} sweeps between key frames" if built.get("sweeps", "0") != "0" else "")
-                if built else ""),
+             f"{len(pool)} clips, {len(pool.frames)} key frames, τc = {pool.tau_c:g}{sim}",
              f"{'subset':<7}{'cat':<5}{'clips':>7}{'share':>8}{'v_q25':>8}{'v_q50':>8}{'v_q75':>8}"]
     n = max(len(pool), 1)
     for r in t.itertuples(index=False):

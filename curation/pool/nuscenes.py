@@ -405,8 +405,15 @@ def load_lidar_sweeps(dataroot: str, version: str) -> LidarSweeps:
         return st.st_size, st.st_mtime_ns
 
     key = (root, stamp("sample_data"), stamp("ego_pose"), stamp("calibrated_sensor"), stamp("sensor"))
-    if key in _SWEEPS_CACHE:
-        return _SWEEPS_CACHE[key]
+    if key not in _SWEEPS_CACHE:
+        out = _read_lidar_sweeps(path)
+        _SWEEPS_CACHE.clear()  # one dataset at a time: a benchmark reads one pool
+        _SWEEPS_CACHE[key] = out
+    return _SWEEPS_CACHE[key]
+
+
+def _read_lidar_sweeps(path) -> LidarSweeps:
+    """:func:`load_lidar_sweeps` without the cache; ``path(table)`` names a table's file."""
     sensors = read_small(path("sensor"), ("token", "channel"))
     lidar_sensors = {s["token"] for s in sensors if s["channel"] == LIDAR_CHANNEL}
     cal = {c["token"]: c for c in read_small(path("calibrated_sensor"), ("token", "sensor_token", "translation",
@@ -427,11 +434,8 @@ def load_lidar_sweeps(dataroot: str, version: str) -> LidarSweeps:
         raise PoolError(f"'{files[i]}' is not a path inside the dataroot (absolute, '..', NUL or backslash)",
                         path=path("sample_data"), token=str(tok[i]), field="filename")
     if not len(tok):
-        out = LidarSweeps(np.zeros(0, object), np.zeros(0, object), np.zeros(0, np.int64), np.zeros(0, object), np.zeros((0, 3)),
-                          np.zeros((0, 3)), np.zeros((0, 4)))
-        _SWEEPS_CACHE.clear()
-        _SWEEPS_CACHE[key] = out
-        return out
+        return LidarSweeps(np.zeros(0, object), np.zeros(0, object), np.zeros(0, np.int64), np.zeros(0, object),
+                           np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)))
     ego_tok = sd.column("ego_pose_token").to_numpy(zero_copy_only=False)
     ep = read_columns(path("ego_pose"), _EGO_POSE,
                       keep=lambda t: pc.is_in(t.column("token"), value_set=pa.array(list(ego_tok), type=pa.string())),
@@ -447,11 +451,9 @@ def load_lidar_sweeps(dataroot: str, version: str) -> LidarSweeps:
     cal_tok = sd.column("calibrated_sensor_token").to_numpy(zero_copy_only=False)
     cal_t = np.array([cal[c]["translation"] for c in cal_tok], dtype=np.float64).reshape(-1, 3)
     cal_q = np.array([cal[c]["rotation"] for c in cal_tok], dtype=np.float64).reshape(-1, 4)
-    out = LidarSweeps(token=tok.astype(object), sample_token=sd.column("sample_token").to_numpy(zero_copy_only=False).astype(object),
-                      timestamp_us=sd.column("timestamp").to_numpy(zero_copy_only=False).astype(np.int64),
-                      lidar_path=files.astype(object),
-                      pose=np.column_stack([trans[:, :2], rules.yaw_from_quaternion(rot)]).reshape(-1, 3),
-                      lidar2ego_translation=cal_t, lidar2ego_rotation=cal_q)
-    _SWEEPS_CACHE.clear()  # one dataset at a time: a benchmark reads one pool
-    _SWEEPS_CACHE[key] = out
-    return out
+    return LidarSweeps(token=tok.astype(object),
+                       sample_token=sd.column("sample_token").to_numpy(zero_copy_only=False).astype(object),
+                       timestamp_us=sd.column("timestamp").to_numpy(zero_copy_only=False).astype(np.int64),
+                       lidar_path=files.astype(object),
+                       pose=np.column_stack([trans[:, :2], rules.yaw_from_quaternion(rot)]).reshape(-1, 3),
+                       lidar2ego_translation=cal_t, lidar2ego_rotation=cal_q)

@@ -50,7 +50,8 @@ class LidarSpec:
         return np.deg2rad(np.linspace(self.elev_min_deg, self.elev_max_deg, self.rings))
 
 
-def _wrap(a):
+def wrap_pi(a):
+    """Angles (rad) wrapped to [-pi, pi)."""
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
@@ -101,12 +102,12 @@ def _cast_boxes(o, az0, boxes, spec, elev, dirs, dist, hit):
     rx, ry = kx - o[0], ky - o[1]
     corner_d = np.hypot(rx, ry)
     centre_a = np.arctan2(cy - o[1], cx - o[0])
-    delta = _wrap(np.arctan2(ry, rx) - centre_a[:, None])
+    delta = wrap_pi(np.arctan2(ry, rx) - centre_a[:, None])
     # origin inside a footprint: every column
     lx = c * (o[0] - cx) + s * (o[1] - cy)
     ly = -s * (o[0] - cx) + c * (o[1] - cy)
     inside = (np.abs(lx) <= ln / 2) & (np.abs(ly) <= wd / 2)
-    a_lo = _wrap(centre_a + delta.min(axis=1) - az0)
+    a_lo = wrap_pi(centre_a + delta.min(axis=1) - az0)
     span = delta.max(axis=1) - delta.min(axis=1)
     c_lo = np.floor(a_lo / daz).astype(np.int64)
     n_c = np.where(inside, n_a, np.minimum(np.ceil(span / daz).astype(np.int64) + 2, n_a))

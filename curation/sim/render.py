@@ -13,7 +13,7 @@ import numpy as np
 
 from curation.io import atomic_write_bytes
 from curation.sim.conditions import CONDITIONS
-from curation.sim.lidar import DEFAULT_AZIMUTHS, LidarSpec, sensor_origin, sweep
+from curation.sim.lidar import DEFAULT_AZIMUTHS, LidarSpec, sensor_origin, sweep, wrap_pi
 from curation.sim.town import PARKED_SIZES, Town
 from curation.sim.traffic import CLASSES, RADIUS_M, SimClip
 
@@ -85,19 +85,21 @@ def add_parked(clip: SimClip, town: Town):
             np.r_[np.zeros(a0, bool), np.ones(len(used), bool)], frame[o], agent[o], allobs[o])
 
 
-def interpolate_between(frame: np.ndarray, agent: np.ndarray, obs: np.ndarray, k: int, frac: float):
-    """The agents seen at both key frames k - 1 and k, at ``frac`` (0..1) of the way between them.
+def lerp_pose(p0: np.ndarray, p1: np.ndarray, frac: float) -> np.ndarray:
+    """Poses (N, 3) x, y, yaw at ``frac`` (0..1) of the way from ``p0`` to ``p1`` (N, >= 3): x, y
+    linearly, yaw the short way round. SUMO moves its agents on straight segments within a step, so
+    linear motion between two 0.5 s steps is the simulator's own."""
+    xy = p0[:, :2] + frac * (p1[:, :2] - p0[:, :2])
+    return np.column_stack([xy, p0[:, 2] + frac * wrap_pi(p1[:, 2] - p0[:, 2])])
 
-    frame, agent (M,) sorted by (frame, agent); obs (M, >= 3) x, y, yaw. Returns (agent ids (A,),
-    (A, 3) x, y, yaw). SUMO moves its agents on straight segments within a step, so linear motion
-    between two 0.5 s steps is the simulator's own; yaw takes the short way round.
-    """
+
+def interpolate_between(frame: np.ndarray, agent: np.ndarray, obs: np.ndarray, k: int, frac: float):
+    """The agents seen at both key frames k - 1 and k, at ``frac`` (0..1) of the way between them
+    (:func:`lerp_pose`). frame, agent (M,) sorted by (frame, agent); obs (M, >= 3) x, y, yaw.
+    Returns (agent ids (A,), (A, 3) x, y, yaw)."""
     a0, a1 = frame == k - 1, frame == k
     common, i0, i1 = np.intersect1d(agent[a0], agent[a1], assume_unique=True, return_indices=True)
-    p0, p1 = obs[a0][i0, :3], obs[a1][i1, :3]
-    dyaw = (p1[:, 2] - p0[:, 2] + np.pi) % (2 * np.pi) - np.pi
-    xy = p0[:, :2] + frac * (p1[:, :2] - p0[:, :2])
-    return common, np.column_stack([xy, p0[:, 2] + frac * dyaw])
+    return common, lerp_pose(obs[a0][i0, :3], obs[a1][i1, :3], frac)
 
 
 def render_clip(clip: SimClip, town: Town, dataroot: str, name: str, timestamps_us: np.ndarray,
@@ -144,13 +146,13 @@ def render_clip(clip: SimClip, town: Town, dataroot: str, name: str, timestamps_
         sfolder = os.path.join(dataroot, "sweeps", "LIDAR_TOP")
         os.makedirs(sfolder, exist_ok=True)
         s_ts, s_pose, s_frame = [], [], []
+        ego = np.column_stack([xy, yaw])
         for k in range(1, clip.ego.shape[0]):
             for s in range(1, sweeps + 1):
                 frac = s / (sweeps + 1)
                 a, o = interpolate_between(frame, agent, obs, k, frac)
-                ex, ey = xy[k - 1] + frac * (xy[k] - xy[k - 1])
-                eyaw = float(yaw[k - 1] + frac * ((yaw[k] - yaw[k - 1] + np.pi) % (2 * np.pi) - np.pi))
-                pts, _ = cast_at(a, o, ex, ey, eyaw, srng)
+                ex, ey, eyaw = lerp_pose(ego[k - 1:k], ego[k:k + 1], frac)[0]
+                pts, _ = cast_at(a, o, ex, ey, float(eyaw), srng)
                 t = int(timestamps_us[k - 1]) + int(round(frac * (int(timestamps_us[k]) - int(timestamps_us[k - 1]))))
                 rel = f"sweeps/LIDAR_TOP/{name}__LIDAR_TOP__{t}.pcd.bin"
                 atomic_write_bytes(os.path.join(dataroot, rel), pts.tobytes(), bulk=True)

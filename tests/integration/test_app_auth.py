@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 
 from tests.builder import VERSION, build_dataset
+from tests.procs import alive, children
 
 pytestmark = pytest.mark.integration
 
@@ -56,8 +57,7 @@ class App:
         self.base = self.url.split("?")[0].rstrip("/")
 
     def children(self) -> list[int]:
-        with open(f"/proc/{self.proc.pid}/task/{self.proc.pid}/children") as f:
-            return [int(p) for p in f.read().split()]
+        return sorted(children(self.proc.pid))
 
     def stop(self):
         if self.proc.poll() is None:
@@ -77,15 +77,6 @@ def running_app(pool_root, tmp_path_factory):
         yield app
     finally:
         app.stop()
-
-
-def _alive(pid: int) -> bool:
-    """True while ``pid`` exists and is not a zombie."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
 
 
 def _status(url: str, headers: dict | None = None) -> tuple[int, str]:
@@ -174,14 +165,14 @@ def test_a_signal_to_the_app_stops_the_marimo_child(pool_root, tmp_path, sig, ho
     try:
         assert "access_token=" in app.url  # a foreign host is served with the token only
         kids = app.children()
-        assert kids and all(_alive(k) for k in kids)
+        assert kids and all(alive(k) for k in kids)
         app.proc.send_signal(sig)
         code = app.proc.wait(timeout=60)
         assert code == (0 if sig == signal.SIGINT else 128 + sig)
         deadline = time.monotonic() + 10
-        while any(_alive(k) for k in kids) and time.monotonic() < deadline:
+        while any(alive(k) for k in kids) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert not any(_alive(k) for k in kids), "the marimo server outlived activead app"
+        assert not any(alive(k) for k in kids), "the marimo server outlived activead app"
         with pytest.raises(OSError):
             urllib.request.urlopen(app.base + "/", timeout=3)
         warned = "warning: serving on 0.0.0.0, reachable beyond this machine" in app.proc.stderr.read()
@@ -215,9 +206,9 @@ def test_a_sigterm_that_lands_on_another_thread_still_stops_the_app(pool_root, t
         assert ctypes.CDLL(None, use_errno=True).syscall(nr, app.proc.pid, tids[0], signal.SIGTERM) == 0
         assert app.proc.wait(timeout=60) == 128 + signal.SIGTERM
         deadline = time.monotonic() + 10
-        while any(_alive(k) for k in kids) and time.monotonic() < deadline:
+        while any(alive(k) for k in kids) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert not any(_alive(k) for k in kids), "the marimo server outlived activead app"
+        assert not any(alive(k) for k in kids), "the marimo server outlived activead app"
     finally:
         app.stop()
 
@@ -229,10 +220,10 @@ def test_sigkill_of_the_app_takes_the_child_down(pool_root, tmp_path):
         app.proc.kill()
         app.proc.wait(timeout=10)
         deadline = time.monotonic() + 20
-        while any(_alive(k) for k in kids) and time.monotonic() < deadline:
+        while any(alive(k) for k in kids) and time.monotonic() < deadline:
             time.sleep(0.2)
-        assert not any(_alive(k) for k in kids), "the marimo server was orphaned (no PR_SET_PDEATHSIG?)"
+        assert not any(alive(k) for k in kids), "the marimo server was orphaned (no PR_SET_PDEATHSIG?)"
     finally:
         for k in kids:
-            if _alive(k):
+            if alive(k):
                 os.kill(k, signal.SIGKILL)

@@ -278,29 +278,6 @@ def test_bad_sweeps_is_one_line(tmp_path):
     assert not os.path.exists(tmp_path / "t")
 
 
-def _children(pid: int) -> set[int]:
-    """The live processes whose parent is ``pid`` (from /proc)."""
-    out = set()
-    for d in os.listdir("/proc"):
-        if d.isdigit():
-            try:
-                with open(f"/proc/{d}/stat") as f:
-                    fields = f.read().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == pid and fields[0] != "Z":
-                out.add(int(d))
-    return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
-
-
 @pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads /proc")
 def test_a_killed_build_leaves_no_workers_running(tmp_path):
     """SIGKILL to the build: its worker processes notice within half a second (a watch thread each,
@@ -310,6 +287,8 @@ def test_a_killed_build_leaves_no_workers_running(tmp_path):
     import sys
     import time
 
+    from tests.procs import alive, children
+
     code = (f"from curation.sim import build_pool; build_pool({str(tmp_path / 'p')!r}, clips=40, seed=5, "
             f"workers=2, progress=False)")
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=os.path.dirname(os.path.dirname(os.path.dirname(
@@ -318,19 +297,19 @@ def test_a_killed_build_leaves_no_workers_running(tmp_path):
     try:
         deadline = time.time() + 60
         while time.time() < deadline and len(workers) < 3:   # two workers and the resource tracker
-            workers = _children(proc.pid)
+            workers = children(proc.pid)
             time.sleep(0.2)
         assert len(workers) >= 2, "the build started no workers"
         time.sleep(3)                                         # inside their SUMO runs
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         deadline = time.time() + 45
-        while time.time() < deadline and any(_alive(w) for w in workers):
+        while time.time() < deadline and any(alive(w) for w in workers):
             time.sleep(0.5)
-        assert not any(_alive(w) for w in workers)
+        assert not any(alive(w) for w in workers)
     finally:
         if proc.poll() is None:
             proc.kill()
         for w in workers:   # a failed run leaves none behind either
-            if _alive(w):
+            if alive(w):
                 os.kill(w, signal.SIGKILL)
