@@ -18,7 +18,7 @@ import pyarrow.compute as pc
 from curation.errors import LabelAccessError, PoolError
 from curation.pool import Pool
 from curation.pool.jsontable import read_columns, read_small
-from curation.pool.rules import FUTURE_STEPS, to_ego_frame, yaw_from_quaternion
+from curation.pool.rules import FUTURE_STEPS, to_ego_frame, wrap_pi, yaw_from_quaternion
 
 LABEL_CLASSES = ("vehicle", "pedestrian", "cyclist")
 _CYCLES = ("vehicle.bicycle", "vehicle.motorcycle")
@@ -37,10 +37,6 @@ def class_of(category: np.ndarray) -> np.ndarray:
     out[np.char.startswith(cat, "human.pedestrian")] = 1
     out[np.isin(cat, _CYCLES)] = 2
     return out
-
-
-def _wrap(a):
-    return (a + np.pi) % (2 * np.pi) - np.pi
 
 
 @dataclass(frozen=True)
@@ -247,7 +243,7 @@ class Oracle:
         src = srt[j] if len(skey) else np.zeros(want.shape, np.int64)
         fut_g = trans[src, :2]                                    # (A, 6, 2) global
         fut = to_ego_frame(fut_g, ego_xy, eyaw)
-        fut_yaw = _wrap(gyaw[src] - eyaw[:, None])
+        fut_yaw = wrap_pi(gyaw[src] - eyaw[:, None])
         fut = np.where(found[..., None], fut, 0.0)
         fut_yaw = np.where(found, fut_yaw, 0.0)
         xy = to_ego_frame(trans[:, None, :2], ego_xy, eyaw)[:, 0]
@@ -256,7 +252,7 @@ class Oracle:
             if len(clip_ids) else []
         self._boxes.update(zip(clip_ids, (int(x) for x in per_clip), strict=True))
         return Labels(sample_token=tokens, offsets=np.concatenate([[0], np.cumsum(counts)]), cls=cls,
-                      category=cat, instance=a_inst, xy=xy, size=size[:, [1, 0]], yaw=_wrap(gyaw - eyaw),
+                      category=cat, instance=a_inst, xy=xy, size=size[:, [1, 0]], yaw=wrap_pi(gyaw - eyaw),
                       fut=fut, fut_mask=found, fut_yaw=fut_yaw, num_lidar_pts=nlp, translation=trans, rotation=rot,
                       wlh=size, chain_translation=trans[np.maximum(chain, 0)],
                       chain_rotation=rot[np.maximum(chain, 0)], chain_mask=chain >= 0)

@@ -10,7 +10,8 @@ previous and the one-before sweeps above 0.3 m: the two previous key frames, or 
 ``sweeps/``) nearest to t - step and t - 2 step, each within half a step of it (else the plane is
 empty), moved by their own ego poses. The cache lives in
 ``activead_home()/cache/bev-<hash of dataroot, version, grid>/<clip id>.npy``, (n_frames, H, W), beside
-``<clip id>.sig``, a digest of the clip's sweep files (path, size, mtime): a changed sweep is re-read.
+``<clip id>.sig``, a digest of the clip's sweep files (path, size, mtime), their times, ego poses and
+calibration: a changed sweep, pose or calibration is re-read.
 A clip id outside the nuScenes alphabet is hashed into the file name.
 """
 
@@ -148,9 +149,11 @@ def history_sources(sw: _Sweeps, cfg: BEVConfig) -> np.ndarray:
     return out
 
 
-def clip_bev(pool: Pool, clip_id: str, cfg: BEVConfig) -> np.ndarray:
-    """(n_frames, H, W) uint8 of one clip, computed from its sweeps."""
-    sw = _clip_sweeps(pool, clip_id, cfg.history_step_s > 0)
+def clip_bev(pool: Pool, clip_id: str, cfg: BEVConfig, sw: _Sweeps | None = None) -> np.ndarray:
+    """(n_frames, H, W) uint8 of one clip, computed from its sweeps (``sw``: the clip's
+    :func:`_clip_sweeps` for ``cfg``, when the caller has them)."""
+    if sw is None:
+        sw = _clip_sweeps(pool, clip_id, cfg.history_step_s > 0)
     src = history_sources(sw, cfg)
     root = pool.source.dataroot
     ego: dict[int, np.ndarray] = {}
@@ -199,12 +202,12 @@ def _cache_name(clip_id: str) -> str:
     return clip_id if is_plain_token(clip_id) else "h-" + hashlib.sha256(str(clip_id).encode()).hexdigest()[:32]
 
 
-def _sweeps_signature(pool: Pool, clip_id: str, between: bool = False) -> str:
-    """A digest of the clip's sweep files (relative path, size, mtime ns; with ``between`` the sweeps
-    between its key frames too), so that a changed sweep re-reads the clip. Checks each file first:
-    inside the dataroot (symlinks resolved), a regular file, a whole number of 20-byte records."""
+def _sweeps_signature(pool: Pool, sw: _Sweeps) -> str:
+    """A digest of what a clip's raster is computed from: each sweep file (relative path, size, mtime
+    ns), its time, ego pose and LiDAR calibration, so that a changed sweep, pose or calibration
+    re-reads the clip. Checks each file first: inside the dataroot (symlinks resolved), a regular
+    file, a whole number of 20-byte records."""
     root = pool.source.dataroot
-    sw = _clip_sweeps(pool, clip_id, between)
     h = hashlib.sha256()
     for rel, tok in zip(sw.path, sw.token, strict=True):
         size = mtime = -1
@@ -216,6 +219,9 @@ def _sweeps_signature(pool: Pool, clip_id: str, between: bool = False) -> str:
                                 f"(5 float32: x, y, z, intensity, ring)", path=full)
             size, mtime = st.st_size, st.st_mtime_ns
         h.update(f"{rel}\0{size}\0{mtime}\n".encode())
+    for a, dtype in ((sw.ts, np.int64), (sw.pose, np.float64), (sw.cal_t, np.float64), (sw.cal_q, np.float64),
+                     (sw.key, np.int64)):
+        h.update(np.ascontiguousarray(a, dtype=dtype).tobytes())
     return h.hexdigest()
 
 
@@ -235,7 +241,8 @@ def load_bev(pool: Pool, clip_ids, cfg: BEVConfig, progress: bool = True) -> np.
     out = np.zeros((n, cfg.size, cfg.size), dtype=np.uint8)
     long_read = progress and len(clip_ids) >= READ_BAR_MIN_CLIPS
     check = tqdm(clip_ids, desc="BEV cache (check)", unit="clip", disable=not long_read, leave=False)
-    sigs = {c: _sweeps_signature(pool, c, cfg.history_step_s > 0) for c in check}
+    sws = {c: _clip_sweeps(pool, c, cfg.history_step_s > 0) for c in check}
+    sigs = {c: _sweeps_signature(pool, sw) for c, sw in sws.items()}
 
     def fresh(c):
         stem = os.path.join(d, _cache_name(c))
@@ -264,7 +271,7 @@ def load_bev(pool: Pool, clip_ids, cfg: BEVConfig, progress: bool = True) -> np.
             if arr is not None and (arr.shape != (nf, cfg.size, cfg.size) or arr.dtype != np.uint8):
                 arr = None
         if arr is None:
-            arr = clip_bev(pool, c, cfg)
+            arr = clip_bev(pool, c, cfg, sws[c])
             buf = io.BytesIO()
             np.save(buf, arr)
             atomic_write_bytes(f, buf.getvalue())

@@ -29,6 +29,11 @@ def quat_matrix(q) -> np.ndarray:
                      np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
 
 
+def wrap_pi(a):
+    """Angles (rad) wrapped to [-pi, pi)."""
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
 def yaw_from_quaternion(q: np.ndarray) -> np.ndarray:
     """Yaw (rad, counter-clockwise about z) of wxyz quaternions, shape (..., 4) -> (...)."""
     q = np.asarray(q, dtype=np.float64)
@@ -119,6 +124,6 @@ def finite_difference_rate(values: np.ndarray, t_s: np.ndarray, clip_start: np.n
     dt = t_s[nxt] - t_s[prv]
     dv = values[nxt] - values[prv]
     if angular:
-        dv = (dv + np.pi) % (2 * np.pi) - np.pi
+        dv = wrap_pi(dv)
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(dt > 0, dv / np.where(dt > 0, dt, 1.0), 0.0)

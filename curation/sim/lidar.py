@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from curation.pool.rules import wrap_pi
+
 SENSOR_T = (0.943713, 0.0, 1.84023)                             # m, in the ego frame (nuScenes)
 SENSOR_Q = (math.cos(-math.pi / 4), 0.0, 0.0, math.sin(-math.pi / 4))  # wxyz: x right, y forward
 GROUND, NOTHING = -1, -2
@@ -48,11 +50,6 @@ class LidarSpec:
     def elevations(self) -> np.ndarray:
         """(rings,) rad, ascending."""
         return np.deg2rad(np.linspace(self.elev_min_deg, self.elev_max_deg, self.rings))
-
-
-def wrap_pi(a):
-    """Angles (rad) wrapped to [-pi, pi)."""
-    return (a + np.pi) % (2 * np.pi) - np.pi
 
 
 def cast(origin: np.ndarray, heading: float, boxes: np.ndarray, spec: LidarSpec,

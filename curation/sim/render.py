@@ -12,8 +12,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from curation.io import atomic_write_bytes
+from curation.pool.rules import wrap_pi
 from curation.sim.conditions import CONDITIONS
-from curation.sim.lidar import DEFAULT_AZIMUTHS, LidarSpec, sensor_origin, sweep, wrap_pi
+from curation.sim.lidar import DEFAULT_AZIMUTHS, LidarSpec, sensor_origin, sweep
 from curation.sim.town import PARKED_SIZES, Town
 from curation.sim.traffic import CLASSES, RADIUS_M, SimClip
 

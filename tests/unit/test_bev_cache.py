@@ -1,5 +1,6 @@
-"""The BEV cache re-reads a clip whose sweep files changed, and reads only files inside the dataroot."""
+"""The BEV cache re-reads a clip whose sweep files or ego poses changed, and reads only files inside the dataroot."""
 
+import json
 import os
 
 import numpy as np
@@ -33,6 +34,27 @@ def test_changed_sweep_is_reread(own_pool):
     assert not np.array_equal(first[0], second[0])   # the stale cache entry was not served
     assert np.array_equal(first[3:], second[3:])     # frames 1 and 2 stack frame 0's sweep as history
     assert np.array_equal(second, load_bev(own_pool, [clip], cfg, progress=False))   # and is cached again
+
+
+def test_changed_ego_pose_is_reread(own_pool):
+    cfg = BEVConfig()
+    clip = clip_of(own_pool, "scene-0005")
+    first = load_bev(own_pool, [clip], cfg, progress=False)
+    root = own_pool.source.dataroot
+    token = own_pool.frames["sample_token"].to_numpy()[own_pool.frame_rows([clip])][0]
+    with open(os.path.join(root, VERSION, "sample_data.json")) as f:
+        pose_token = next(r["ego_pose_token"] for r in json.load(f)
+                          if r["sample_token"] == token and r["is_key_frame"] and "LIDAR_TOP" in r["filename"])
+    path = os.path.join(root, VERSION, "ego_pose.json")
+    with open(path) as f:
+        poses = json.load(f)
+    next(r for r in poses if r["token"] == pose_token)["translation"][0] += 3.0   # frame 0 moved 3 m east
+    with open(path, "w") as f:
+        json.dump(poses, f)
+    second = load_bev(load_nuscenes(root, VERSION), [clip], cfg, progress=False)
+    assert np.array_equal(first[0], second[0])       # frame 0's own sweep is drawn in its own ego frame
+    assert not np.array_equal(first[1], second[1])   # frame 1's history plane shows frame 0's sweep moved
+    assert np.array_equal(first[3:], second[3:])     # frames 3.. never see frame 0
 
 
 def test_sweep_outside_the_dataroot_is_refused(own_pool, tmp_path):

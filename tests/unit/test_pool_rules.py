@@ -4,6 +4,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from curation.pool import rules
 
@@ -86,3 +88,11 @@ def test_finite_difference_speed_central_and_one_sided():
     np.testing.assert_allclose(v, [2.0, 3.0, 5.0, 6.0])
     single = rules.finite_difference_speed(xy[:1], t[:1], np.zeros(1, int), np.ones(1, int))
     assert single.tolist() == [0.0]
+
+
+@given(st.floats(-1e4, 1e4, allow_nan=False))
+def test_wrap_pi_lands_in_range_and_keeps_the_angle(a):
+    w = float(rules.wrap_pi(np.float64(a)))
+    assert -math.pi <= w < math.pi + 1e-12
+    assert math.isclose(math.cos(w), math.cos(a), abs_tol=1e-9)
+    assert math.isclose(math.sin(w), math.sin(a), abs_tol=1e-9)
