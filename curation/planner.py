@@ -227,12 +227,18 @@ def checkpoint_planner(path: str) -> str | None:
     return str(name) if name else None
 
 
+class ConfigValueError(ActiveADError):
+    """A planner option of the wrong type or outside its config's ``BOUNDS`` (raised as the config is
+    built, see :func:`check_config`)."""
+
+
 class CheckpointConfigError(ActiveADError):
     """A checkpoint whose config or weights do not make a valid planner (unknown key, wrong type,
     out of bounds, weights of another shape)."""
 
 
-def checked_config(path: str, config, cls, bounds: dict | None = None) -> dict:
+def checked_config(path: str, config, cls, bounds: dict | None = None, error: type = CheckpointConfigError,
+                   noun: str = "config field") -> dict:
     """A checkpoint's ``config`` checked like CLI arguments before anything is built from it.
 
     ``cls`` is the planner's config dataclass: every key must be one of its fields and of its
@@ -240,21 +246,20 @@ def checked_config(path: str, config, cls, bounds: dict | None = None) -> dict:
     bool). ``bounds`` (default ``cls.BOUNDS``) maps a field to ``(lo, hi)``, inclusive, or a label to
     ``(fn, lo, hi, reads)`` with ``fn(values) -> number`` for a bound on derived sizes (a BEV grid's
     cells per side), ``reads`` the fields ``fn`` reads, which the error names with their values.
-    Returns the dict to build ``cls`` from; a :class:`CheckpointConfigError` names the file, the
-    field and the value otherwise."""
+    Returns the dict to build ``cls`` from; an ``error`` (default :class:`CheckpointConfigError`)
+    names the file, the field (``noun``) and the value otherwise."""
     import math
     from dataclasses import MISSING, fields
 
     def bad(key, value, why):
-        raise CheckpointConfigError(f"{path}: config field '{key}': {json_text(value)} {why}")
+        raise error(f"{path}: {noun} '{key}': {json_text(value)} {why}")
 
     if not isinstance(config, dict):
-        raise CheckpointConfigError(f"{path}: field 'config' is a {type(config).__name__}, not an object")
+        raise error(f"{path}: field 'config' is a {type(config).__name__}, not an object")
     known = {f.name: f for f in fields(cls)}
     for key in config:
         if key not in known:
-            raise CheckpointConfigError(f"{path}: config field '{key}' is unknown "
-                                        f"(known: {', '.join(sorted(known))})")
+            raise error(f"{path}: {noun} '{key}' is unknown (known: {', '.join(sorted(known))})")
     values = {}
     for key, value in config.items():
         f = known[key]
@@ -281,12 +286,20 @@ def checked_config(path: str, config, cls, bounds: dict | None = None) -> dict:
             continue
         if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
             if fn is None:
-                raise CheckpointConfigError(f"{path}: config field '{key}': {json_text(config.get(key, v))} is "
-                                            f"outside [{lo:g}, {hi:g}]")
+                raise error(f"{path}: {noun} '{key}': {json_text(config.get(key, v))} is outside [{lo:g}, {hi:g}]")
             given = ", ".join(f"{k}={json_text(full[k])}" for k in reads)
-            raise CheckpointConfigError(f"{path}: config fields {given}: {key} = {json_text(round(v, 6))} is "
-                                        f"outside [{lo:g}, {hi:g}]")
+            raise error(f"{path}: {noun}s {given}: {key} = {json_text(round(v, 6))} is outside [{lo:g}, {hi:g}]")
     return values
+
+
+def check_config(config) -> None:
+    """A planner config dataclass's own values checked as :func:`checked_config` checks a
+    checkpoint's (types, ``BOUNDS``); called from the config's ``__post_init__``, so that an option
+    out of range is one :class:`ConfigValueError` naming it, not a failure deep in a training."""
+    from dataclasses import fields
+
+    checked_config(type(config).__name__, {f.name: getattr(config, f.name) for f in fields(config)}, type(config),
+                   error=ConfigValueError, noun="option")
 
 
 def json_text(value, limit: int = 60) -> str:

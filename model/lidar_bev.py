@@ -26,7 +26,7 @@ from tqdm.auto import tqdm
 
 from curation.errors import ActiveADError
 from curation.outputs import PlannerOutputs
-from curation.planner import checked_config, load_weights
+from curation.planner import check_config, checked_config, load_weights
 from curation.pool import Pool
 from model.bev import BEVConfig, load_bev
 from model.common import (
@@ -88,11 +88,7 @@ class LidarBEVConfig:
 
     def __post_init__(self):
         check_device(self.device)
-        lo, hi = self.BOUNDS["history_step_s"]
-        h = self.history_step_s
-        if isinstance(h, bool) or not (isinstance(h, (int, float)) and lo <= h <= hi):
-            raise ActiveADError(f"history_step_s must be a number of seconds in [{lo}, {hi}] (0: the "
-                                f"previous key frames), got {self.history_step_s!r}")
+        check_config(self)
 
     @property
     def bev(self) -> BEVConfig:

@@ -11,7 +11,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from curation.outputs import PlannerOutputs
-from curation.planner import checked_config, load_weights
+from curation.planner import check_config, checked_config, load_weights
 from curation.pool import Pool
 from model.common import (
     TIMES,
@@ -92,6 +92,7 @@ class EgoMLPConfig:
 
     def __post_init__(self):
         check_device(self.device)
+        check_config(self)
 
 
 class FittedEgoMLP:

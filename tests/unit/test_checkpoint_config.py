@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from curation.errors import ActiveADError
-from curation.planner import CheckpointConfigError, checked_config, get_planner
+from curation.planner import CheckpointConfigError, ConfigValueError, checked_config, get_planner
 
 
 def _write(path, planner, config, state=None):
@@ -91,3 +91,28 @@ def test_a_checkpoint_that_would_run_code_is_one_line_and_runs_nothing(tmp_path)
     assert "\n" not in text and text.startswith(f"{path}: not a readable checkpoint (UnpicklingError: "), text
     assert "posix.system" in text and "weights_only" not in text, text
     assert not marker.exists()
+
+
+@pytest.mark.parametrize("planner,options,message", [
+    ("lidar-bev", {"epochs": 0}, "LidarBEVConfig: option 'epochs': 0 is outside [1, 100000]"),
+    ("lidar-bev", {"width": 0}, "LidarBEVConfig: option 'width': 0 is outside [1, 256]"),
+    ("lidar-bev", {"lr": float("nan")}, "LidarBEVConfig: option 'lr': NaN is not a finite number"),
+    ("lidar-bev", {"batch_size": "64"}, "LidarBEVConfig: option 'batch_size': \"64\" is not an integer"),
+    ("lidar-bev", {"labels": 1}, "LidarBEVConfig: option 'labels': 1 is not a boolean"),
+    ("lidar-bev", {"half_range": 400.0}, "LidarBEVConfig: options half_range=400.0, resolution=0.5: BEV grid cells "
+                                         "per side (2·half_range/resolution) = 1600.0 is outside [4, 512]"),
+    ("motion-bev", {"score_min": 2.0}, "MotionBEVConfig: option 'score_min': 2.0 is outside [0, 1]"),
+    ("agent-bev", {"dim": 63}, "AgentBEVConfig: options dim=63, heads=4: dim modulo heads"),
+    ("ego-mlp", {"hidden": 0}, "EgoMLPConfig: option 'hidden': 0 is outside [1, 4096]"),
+])
+def test_an_option_out_of_bounds_fails_as_the_planner_is_built(planner, options, message):
+    """The options a planner is built with are checked like a checkpoint's config: one line naming the
+    option, before any training (a width of 0 used to fail inside torch, a NaN lr to train on NaNs)."""
+    with pytest.raises(ConfigValueError) as e:
+        get_planner(planner, **options)
+    assert str(e.value).startswith(message) and "\n" not in str(e.value)
+
+
+def test_options_inside_the_bounds_build():
+    assert get_planner("lidar-bev", epochs=1, lr=1, history_step_s=0.25).config.lr == 1
+    assert get_planner("ego-mlp", hidden=4096).config.hidden == 4096
