@@ -29,7 +29,7 @@ from curation.outputs import load_outputs, save_outputs
 from curation.planner import save_fitted
 from curation.pool import Pool
 from curation.pool.writer import atomic_write_bytes
-from curation.strategies import STRATEGIES
+from curation.strategies import SEED_MAX, STRATEGIES
 
 TABLE2 = ("random", "coreset", "vaal", "activeft", "ego-diversity", "activead", "activead-plus")
 PLUS_ABLATIONS = ("plus-no-criteria", "plus-no-bins", "plus-ed-quotas", "plus-sc-au", "plus-typical",
@@ -168,6 +168,19 @@ def parse_fractions(text: str, what: str = "--budgets") -> tuple[float, ...]:
         raise ActiveADError(f"{what} must be comma-separated fractions in (0, 1], got '{text}'") from None
     if not vals or any(not (0 < v <= 1) for v in vals) or any(b <= a for a, b in zip(vals, vals[1:])):
         raise ActiveADError(f"{what} must be increasing fractions in (0, 1], got '{text}'")
+    return vals
+
+
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """'0,1,2' -> (0, 1, 2): distinct integers in [0, SEED_MAX], else one-line error (a repeated seed
+    would write the same rows twice)."""
+    try:
+        vals = tuple(int(x.strip()) for x in str(text).split(",") if x.strip())
+    except ValueError:
+        raise ActiveADError(f"--seeds must be comma-separated integers in [0, {SEED_MAX}], "
+                            f"got '{text}'") from None
+    if not vals or any(not 0 <= v <= SEED_MAX for v in vals) or len(set(vals)) != len(vals):
+        raise ActiveADError(f"--seeds must be distinct integers in [0, {SEED_MAX}], got '{text}'")
     return vals
 
 

@@ -54,7 +54,9 @@ def manifest_ref(path: str) -> dict:
 
 
 def check_target(out: str) -> None:
-    """Refuse a target that is a file, or a folder that is not empty (one line)."""
+    """Refuse an empty path, a target that is a file, or a folder that is not empty (one line)."""
+    if not str(out).strip():
+        raise ExportError("an empty --out (it would name the current folder); name a new or empty folder")
     if os.path.lexists(out) and not os.path.isdir(out):
         raise ExportError(f"{out}: exists and is not a folder")
     if os.path.isdir(out) and os.listdir(out):

@@ -45,10 +45,20 @@ def _umask() -> int:
 
 
 def _check_target(path: str) -> str:
-    """The absolute target path, refusing a directory there (one line, before anything is written)."""
+    """The absolute target path, refusing an empty path, a directory there, and anything there that
+    is not a regular file or a symlink (a device such as /dev/null, a FIFO, a socket: the rename
+    would replace it), each in one line before anything is written."""
+    if not str(path).strip():
+        raise WriteError("an empty path (it would name the current folder); name a file to write")
     p = os.path.abspath(os.path.expanduser(str(path)))
     if os.path.isdir(p) and not os.path.islink(p):
         raise WriteError(f"{path}: is a directory; name a file to write")
+    try:
+        mode = os.lstat(p).st_mode
+    except OSError:
+        return p
+    if not (stat.S_ISREG(mode) or stat.S_ISLNK(mode)):
+        raise WriteError(f"{path}: exists and is not a regular file (a device, FIFO or socket); name a file to write")
     return p
 
 
@@ -229,7 +239,12 @@ def atomic_dir(path: str, exists: str = "replace") -> Iterator[str]:
     either copy is the right one."""
     if exists not in ("replace", "keep"):
         raise ValueError(f"atomic_dir: exists must be 'replace' or 'keep', not {exists!r}")
-    p = os.path.abspath(str(path))
+    if not str(path).strip():
+        raise WriteError("an empty path (it would name the current folder); name a folder to write")
+    p = os.path.abspath(os.path.expanduser(str(path)))
+    cwd = os.getcwd()
+    if exists == "replace" and (cwd == p or cwd.startswith(p.rstrip(os.sep) + os.sep)):
+        raise WriteError(f"{path}: is the current folder or holds it; name another folder to write")
     parent = os.path.dirname(p)
     prefix = f"{os.path.basename(p)}{TMP_TAG}"
     try:

@@ -316,8 +316,15 @@ def json_text(value, limit: int = 60) -> str:
 def load_weights(path: str, module, state) -> None:
     """``module.load_state_dict(state)``; weights of another shape or missing tensors raise a
     :class:`CheckpointConfigError` naming the file instead of torch's multi-line RuntimeError."""
+    import torch
+
     if not isinstance(state, dict):
         raise CheckpointConfigError(f"{path}: field 'state' is a {type(state).__name__}, not a dict of tensors")
+    for k, v in state.items():
+        if not isinstance(k, str) or not isinstance(v, torch.Tensor) or v.is_complex():
+            what = type(v).__name__ if not isinstance(v, torch.Tensor) else f"a {v.dtype} tensor"
+            raise CheckpointConfigError(f"{path}: field 'state': entry {json_text(k) if isinstance(k, str) else repr(k)[:60]} "
+                                        f"holds {what}; a state holds named real tensors")
     try:
         module.load_state_dict(state)
     except (RuntimeError, KeyError, TypeError) as e:

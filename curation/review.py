@@ -202,8 +202,8 @@ def read_review(path: str) -> Review:
     try:
         with open(path, encoding="utf-8") as f:
             d = json.load(f)
-    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
-        raise ReviewError(f"{path}: not valid JSON ({str(e).splitlines()[0][:80]})") from None
+    except (ValueError, RecursionError) as e:  # malformed, not UTF-8, nested too deep, an integer too long
+        raise ReviewError(f"{path}: not valid JSON ({(str(e).splitlines() or [type(e).__name__])[0][:80]})") from None
     return review_from_dict(d, path)
 
 

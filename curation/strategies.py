@@ -28,6 +28,7 @@ from curation.select.criteria import CRITERIA, DELTA_D, EPS_A
 from curation.select.plus import DE_KINDS, NORMALISE, PICKS, QUOTAS, activead_plus_selection
 
 NEEDS = ("outputs", "embedding", "sensors")
+SEED_MAX = 2**32 - 1  # a run's or a selection's seed lies in [0, SEED_MAX] (numpy's legacy range; torch takes it too)
 
 
 @dataclass(frozen=True)

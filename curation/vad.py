@@ -17,6 +17,7 @@ validated parts), torch tensors and builtin containers; mmdet3d box classes beco
 
 from __future__ import annotations
 
+import math
 import os
 import pickle
 
@@ -25,6 +26,7 @@ import numpy as np
 from curation import safe_pickle
 from curation.errors import ActiveADError
 from curation.outputs import PlannerOutputs
+from curation.pool.nuscenes import ROTATION_NORM_TOL
 from curation.pool.rules import quat_matrix  # the one definition (re-exported here)
 from curation.safe_pickle import BoxHolder
 
@@ -124,18 +126,65 @@ def infos_list(infos, path: str = "<infos>") -> list[dict]:
     recs = infos.get("infos") if isinstance(infos, dict) else infos
     if not isinstance(recs, list) or not all(isinstance(r, dict) for r in recs):
         raise VADError(f"{path}: expected dict(infos=[...]) or a list of sample dicts")
+    seen: dict = {}
     for i, r in enumerate(recs):
         for k in ("token", "lidar2ego_translation", "lidar2ego_rotation"):
             if k not in r:
                 raise VADError(f"{path}: infos record {i} lacks field '{k}'")
+        tok = str(r["token"])
+        if tok in seen:
+            raise VADError(f"{path}: infos records {seen[tok]} and {i} share the token '{tok[:60]}'")
+        seen[tok] = i
+        ts = r.get("timestamp", 0)
+        if isinstance(ts, bool) or not isinstance(ts, (int, float, np.integer, np.floating)) or not math.isfinite(ts):
+            raise VADError(f"{path}: infos record {i} ('{tok[:60]}') field 'timestamp' is {str(ts)[:40]!r}, "
+                           "not a finite number (µs)")
     return sorted(recs, key=lambda r: r.get("timestamp", 0)) if all("timestamp" in r for r in recs) else list(recs)
 
 
+def _calibration_of(info: dict, i: int, path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(R (3, 3), t (3,), q (4,)) of an infos record's lidar2ego, checked: finite, a 3-vector and a
+    unit wxyz quaternion (within ROTATION_NORM_TOL); else one VADError naming the record and field."""
+    for k, n in (("lidar2ego_translation", 3), ("lidar2ego_rotation", 4)):
+        try:
+            a = np.asarray(info[k], dtype=np.float64)
+        except (TypeError, ValueError):
+            a = None
+        if a is None or a.shape != (n,) or not np.isfinite(a).all() or np.abs(a).max() > MAX_ABS or (
+                n == 4 and abs(np.linalg.norm(a) - 1.0) > ROTATION_NORM_TOL):
+            want = "3 finite numbers (m)" if n == 3 else "a unit quaternion (4 numbers, wxyz)"
+            raise VADError(f"{path}: infos record {i} ('{str(info['token'])[:60]}') field '{k}' is not {want}: "
+                           f"{str(info[k])[:60]}")
+        if n == 3:
+            t = a
+        else:
+            q = a
+    return quat_matrix(q), t, q
+
+
+def _array(pb: dict, key: str, i: int, token, path: str, shape=None) -> np.ndarray:
+    """``pts_bbox[key]`` as float64 (reshaped to ``shape`` if given); a value that is not numeric or
+    does not fit is one VADError naming the file, sample, token and field."""
+    try:
+        a = _np(pb[key]).astype(np.float64)
+        return a if shape is None else a.reshape(shape)
+    except (TypeError, ValueError) as e:
+        shape_of = getattr(_np(pb[key]), "shape", "?") if not isinstance(e, TypeError) else "?"
+        raise VADError(f"{path}: sample {i} ('{str(token)[:60]}') field 'pts_bbox.{key}' (shape {shape_of}) "
+                       f"does not fit: {str(e).splitlines()[0][:80]}") from None
+
+
+MAX_ABS = 1e6  # m (or a score): a VAD output beyond this is not a measurement (it would overflow the frame changes)
+
+
 def _check_finite(a: np.ndarray, path: str, i: int, token, key: str) -> None:
-    """A VADError naming the file, sample, token, field and index of the first NaN or infinity in ``a``."""
-    if a.size and not np.isfinite(a).all():
-        at = tuple(int(j) for j in np.argwhere(~np.isfinite(a))[0])
-        raise VADError(f"{path}: sample {i} ('{token}') 'pts_bbox.{key}' holds a non-finite value at {at}")
+    """A VADError naming the file, sample, token, field and index of the first NaN, infinity or value
+    beyond ±MAX_ABS in ``a``."""
+    bad = ~np.isfinite(a) | (np.abs(np.nan_to_num(a)) > MAX_ABS) if a.size else np.zeros(0, bool)
+    if bad.any():
+        at = tuple(int(j) for j in np.argwhere(bad)[0])
+        raise VADError(f"{path}: sample {i} ('{token}') 'pts_bbox.{key}' holds {float(a[at])} at {at}, not a finite "
+                       f"number within ±{MAX_ABS:g}")
 
 
 def vad_to_outputs(results, infos, results_path: str = "<results>", infos_path: str = "<infos>",
@@ -155,33 +204,39 @@ def vad_to_outputs(results, infos, results_path: str = "<results>", infos_path: 
         for k in ("boxes_3d", "scores_3d", "labels_3d", "trajs_3d", "ego_fut_preds"):
             if k not in pb:
                 raise VADError(f"{results_path}: sample {i} ('{info['token']}') lacks 'pts_bbox.{k}'")
-        R = quat_matrix(info["lidar2ego_rotation"])
-        t = np.asarray(info["lidar2ego_translation"], dtype=np.float64)
-        if R.shape != (3, 3) or t.shape != (3,) or not (np.isfinite(R).all() and np.isfinite(t).all()):
-            raise VADError(f"{infos_path}: infos record {i} ('{info['token']}') has a malformed lidar2ego "
-                           f"translation or rotation")
-        ego = _np(pb["ego_fut_preds"]).astype(np.float64)
+        R, t, q = _calibration_of(info, i, infos_path)
+        tok = info["token"]
+        ego = _array(pb, "ego_fut_preds", i, tok, results_path)
         if ego.shape != (3, 6, 2):
             raise VADError(f"{results_path}: sample {i} 'ego_fut_preds' has shape {ego.shape}, expected (3, 6, 2)")
-        plans.append(lidar_plan_to_ego(np.cumsum(ego, axis=1)[None], t, info["lidar2ego_rotation"])[0])
-        scores = _np(pb["scores_3d"]).astype(np.float64).reshape(-1)
-        boxes = _np(pb["boxes_3d"]).astype(np.float64)
+        _check_finite(ego, results_path, i, tok, "ego_fut_preds")
+        plans.append(lidar_plan_to_ego(np.cumsum(ego, axis=1)[None], t, q)[0])
+        scores = _array(pb, "scores_3d", i, tok, results_path, (-1,))
+        boxes = _array(pb, "boxes_3d", i, tok, results_path)
         if boxes.ndim != 2:
-            boxes = boxes.reshape(0, 9) if boxes.size == 0 else boxes.reshape(1, -1)
-        labels = _np(pb["labels_3d"]).astype(np.int64).reshape(-1)
+            boxes = _array(pb, "boxes_3d", i, tok, results_path, (0, 9) if boxes.size == 0 else (1, -1))
+        if boxes.shape[1] < 7:
+            raise VADError(f"{results_path}: sample {i} ('{str(tok)[:60]}') field 'pts_bbox.boxes_3d' has "
+                           f"{boxes.shape[1]} columns, expected 7 or 9 (x, y, z, w, l, h, yaw[, vx, vy])")
+        labels_f = _array(pb, "labels_3d", i, tok, results_path, (-1,))
         n = len(scores)
-        trajs = _np(pb["trajs_3d"]).astype(np.float64).reshape(n, -1, 12) if n else np.zeros((0, 6, 12))
-        if boxes.shape[0] != n or labels.shape[0] != n or trajs.shape[0] != n:
-            raise VADError(f"{results_path}: sample {i} has {boxes.shape[0]} boxes, {n} scores, {labels.shape[0]} "
+        trajs = _array(pb, "trajs_3d", i, tok, results_path, (n, -1, 12)) if n else np.zeros((0, 6, 12))
+        if boxes.shape[0] != n or labels_f.shape[0] != n or trajs.shape[0] != n:
+            raise VADError(f"{results_path}: sample {i} has {boxes.shape[0]} boxes, {n} scores, {labels_f.shape[0]} "
                            f"labels and {trajs.shape[0]} trajectories")
-        if ((labels < 0) | (labels >= len(VAD_CLASSES))).any():
-            raise VADError(f"{results_path}: sample {i} 'labels_3d' holds {labels.max()}, outside 0..9")
+        bad = ~np.isfinite(labels_f) | (labels_f != np.round(labels_f)) | (labels_f < 0) | (labels_f >= len(VAD_CLASSES))
+        if bad.any():
+            raise VADError(f"{results_path}: sample {i} 'labels_3d' holds {labels_f[bad][0]}, not a class 0..9")
+        labels = labels_f.astype(np.int64)
+        if n and trajs.shape[1] == 0:
+            raise VADError(f"{results_path}: sample {i} ('{str(tok)[:60]}') field 'pts_bbox.trajs_3d' holds no "
+                           "modes (shape (n, 0)); expected (n, modes × 12)")
         # (a box's velocity may be NaN: the import then carries no velocities)
-        for k, a in (("ego_fut_preds", ego), ("boxes_3d", boxes[:, :7]), ("scores_3d", scores), ("trajs_3d", trajs)):
+        for k, a in (("boxes_3d", boxes[:, :7]), ("scores_3d", scores), ("trajs_3d", trajs)):
             _check_finite(a, results_path, i, info["token"], k)
         K = trajs.shape[1]
         if "traj_scores" in pb and pb["traj_scores"] is not None:
-            ts = _np(pb["traj_scores"]).astype(np.float64).reshape(n, K)
+            ts = _array(pb, "traj_scores", i, tok, results_path, (n, K))
             _check_finite(ts, results_path, i, info["token"], "traj_scores")
             if ts.size and ts.min() >= 0 and ts.max() <= 1:
                 prob = ts / np.maximum(ts.sum(1, keepdims=True), 1e-12)

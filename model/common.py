@@ -143,7 +143,7 @@ def load_checkpoint(path: str, planner: str | None = None) -> tuple[str, dict, d
         raise CheckpointError(f"{path}: field 'planner' is '{ck.get('planner')}', expected '{planner}'")
     try:
         config = json.loads(ck["config"])
-    except (KeyError, TypeError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"{path}: field 'config' is not JSON ({e})") from None
+    except (KeyError, TypeError, ValueError, RecursionError) as e:  # also nested too deep, an integer too long
+        raise CheckpointError(f"{path}: field 'config' is not JSON ({(str(e).splitlines() or [type(e).__name__])[0][:80]})") from None
     return ck["planner"], config, ck.get("state", {})
 

@@ -23,3 +23,11 @@ def open_pool(dataroot: str | None, version: str | None, splits: str | None = No
     from curation import api
 
     return api.open_pool(dataroot, version, splits, split, tau_c, build=True)
+
+
+def nonempty_path(value):
+    """``--out``'s check (a typer callback): an empty or blank path, which would name the current
+    folder, is refused in one line before anything runs."""
+    if value is not None and not str(value).strip():
+        raise typer.BadParameter("an empty path names the current folder; name a file or folder")
+    return value

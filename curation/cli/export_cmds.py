@@ -7,14 +7,14 @@ from typing import Annotated
 import typer
 
 from curation.cli.app import manifest_app
-from curation.cli.common import DataRoot, Splits, Version
+from curation.cli.common import DataRoot, Splits, Version, nonempty_path
 from curation.io import dumps
 
 
 @manifest_app.command("export")
 def export(manifest: Annotated[str, typer.Argument(help="Manifest JSON whose selected clips to export.")],
            fmt: Annotated[str, typer.Option("--format", help="nuscenes, cvat, labelstudio or csv.")] = ...,
-           out: Annotated[str, typer.Option("--out", help="Export folder (new or empty).")] = ...,
+           out: Annotated[str, typer.Option("--out", callback=nonempty_path, help="Export folder (new or empty).")] = ...,
            copy: Annotated[bool, typer.Option("--copy", help="nuscenes: copy the sensor files instead of symlinking them.")] = False,
            annotations: Annotated[bool, typer.Option("--annotations", help="nuscenes: keep the source's boxes (sample_annotation, instance) of the clips.")] = False,
            force: Annotated[bool, typer.Option("--force", help="Use a pool whose fingerprint differs from the manifest's.")] = False,

@@ -11,7 +11,7 @@ import typer
 
 from curation import strategies
 from curation.cli.app import app
-from curation.cli.common import DataRoot, Splits, TauC, Version, open_pool
+from curation.cli.common import DataRoot, Splits, TauC, Version, nonempty_path, open_pool
 from curation.cli.planner_cmds import Device, make_planner, planner_options
 from curation.cli.select_cmds import BoxScore, CostConstant, CostCsv, CostFill, ScheduleUnit, loop_cost_fields
 from curation.engine.cli import EngineOpt, RayAddressOpt
@@ -23,7 +23,7 @@ Strategy = Annotated[str, typer.Option("--strategy", help="A registered strategy
                                                           + ", ".join(strategies.names()))]
 Planner = Annotated[str, typer.Option("--planner", help="Registered planner name.")]
 Epochs = Annotated[int | None, typer.Option("--epochs", min=1, help="Training epochs per round (planner default if unset).")]
-Seed = Annotated[int, typer.Option("--seed")]
+Seed = Annotated[int, typer.Option("--seed", min=0, max=strategies.SEED_MAX)]
 Gamma = Annotated[float, typer.Option("--gamma", help="Ego-Diversity exponent γ.")]
 Alpha = Annotated[float, typer.Option("--alpha", help="Weight of Soft Collision.")]
 Beta = Annotated[float, typer.Option("--beta", help="Weight of Agent Uncertainty.")]
@@ -68,7 +68,7 @@ def make_engine(engine: str, ray_address: str | None):
 
 
 @app.command("loop")
-def loop(out: Annotated[str, typer.Option("--out", help="Run folder (rounds are checkpointed here).")],
+def loop(out: Annotated[str, typer.Option("--out", callback=nonempty_path, help="Run folder (rounds are checkpointed here).")],
          strategy: Strategy = "activead",
          schedule: Annotated[str, typer.Option("--schedule", help="Cumulative budgets, fractions of the train split.")] = "0.1,0.2,0.3",
          seed: Seed = 0, epochs: Epochs = None, planner: Planner = "lidar-bev", gamma: Gamma = 0.5,
@@ -99,7 +99,7 @@ def loop(out: Annotated[str, typer.Option("--out", help="Run folder (rounds are 
 
 
 @app.command("curate")
-def curate(out: Annotated[str, typer.Option("--out", help="Manifest of every clip to label (JSON + CSV twin).")],
+def curate(out: Annotated[str, typer.Option("--out", callback=nonempty_path, help="Manifest of every clip to label (JSON + CSV twin).")],
            budget: Annotated[float, typer.Option("--budget", help="Fraction of the train split to label.")] = 0.3,
            rounds: Annotated[int, typer.Option("--rounds", min=1, help="Selection rounds (the budget in equal steps).")] = 3,
            seed: Seed = 0, epochs: Epochs = None, planner: Planner = "lidar-bev", gamma: Gamma = 0.5,
@@ -162,7 +162,7 @@ def format_summary(s: dict) -> str:
 
 
 @app.command("bench")
-def bench(out: Annotated[str, typer.Option("--out", help="Benchmark folder (results.parquet, REPORT.md, charts).")],
+def bench(out: Annotated[str, typer.Option("--out", callback=nonempty_path, help="Benchmark folder (results.parquet, REPORT.md, charts).")],
           preset: Annotated[str, typer.Option("--preset", help="quick, full or paper (curation.benchmark.PRESETS).")] = "quick",
           seeds: Annotated[str | None, typer.Option("--seeds", help="Comma-separated seeds (preset default if unset).")] = None,
           planner: Annotated[str | None, typer.Option("--planner", help="Planner (preset default if unset).")] = None,
@@ -186,7 +186,7 @@ def bench(out: Annotated[str, typer.Option("--out", help="Benchmark folder (resu
         raise ActiveADError(f"--preset must be one of {', '.join(B.PRESETS)}, got '{preset}'")
     pr = B.PRESETS[preset]
     if seeds:
-        pr = replace(pr, seeds=tuple(int(s) for s in seeds.split(",")))
+        pr = replace(pr, seeds=B.parse_seeds(seeds))
     if planner:
         pr = replace(pr, planner=planner)
     if epochs:

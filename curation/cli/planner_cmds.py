@@ -9,13 +9,13 @@ from typing import Annotated
 import typer
 
 from curation.cli.app import app, manifest_app
-from curation.cli.common import DataRoot, Splits, Version, open_pool
+from curation.cli.common import DataRoot, Splits, Version, nonempty_path, open_pool
 from curation.engine.cli import EngineOpt, RayAddressOpt
 from curation.errors import ActiveADError
 from curation.io import dumps
 from curation.planner import checkpoint_planner, progress_kw, save_fitted
 
-Out = Annotated[str, typer.Option("--out", help="File to write (atomically).")]
+Out = Annotated[str, typer.Option("--out", callback=nonempty_path, help="File to write (atomically).")]
 Device = Annotated[str, typer.Option("--device", help="auto | cpu | cuda (auto: CUDA when present).")]
 
 
@@ -176,7 +176,7 @@ def evaluate(outputs: Annotated[str, typer.Option("--outputs", help="activead.ou
 def import_vad(results: Annotated[str, typer.Option("--results", help="VAD test output pkl (tools/test.py --out).")],
                infos: Annotated[str, typer.Option("--infos", help="VAD infos pkl of the same split.")],
                out: Out,
-               score_min: Annotated[float, typer.Option("--score-min", help="Drop boxes scoring below this.")] = 0.0):
+               score_min: Annotated[float, typer.Option("--score-min", min=0.0, max=1.0, help="Drop boxes scoring below this (0-1).")] = 0.0):
     """Convert VAD's test outputs to activead.outputs/v1 (ego frame, cumulative positions; VAD's
     LiDAR-path plans moved to the ego origin with the calibration's lever arm)."""
     from curation.outputs import save_outputs

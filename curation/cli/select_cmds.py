@@ -14,7 +14,7 @@ import typer
 
 from curation import strategies
 from curation.cli.app import app, manifest_app, select_app
-from curation.cli.common import DataRoot, Split, Splits, TauC, Version, open_pool
+from curation.cli.common import DataRoot, Split, Splits, TauC, Version, nonempty_path, open_pool
 from curation.engine.cli import EngineOpt, RayAddressOpt
 from curation.io import dumps
 from curation.pool.rules import DEFAULT_TAU_C
@@ -23,8 +23,8 @@ from curation.select.criteria import DELTA_D, EPS_A
 N = Annotated[int | None, typer.Option("--n", help="Number of clips to select.")]
 Fraction = Annotated[float | None, typer.Option("--fraction", help="Select this fraction of the pool's clips instead of --n.")]
 Labeled = Annotated[str | None, typer.Option("--labeled", help="Manifest of the previous round: its labeled and selected clips are excluded.")]
-Seed = Annotated[int, typer.Option("--seed", help="Random seed (recorded in the manifest; null there for a selection that uses none, such as the criteria's top-n query).")]
-Out = Annotated[str, typer.Option("--out", help="Manifest to write (JSON; a CSV twin is written next to it).")]
+Seed = Annotated[int, typer.Option("--seed", min=0, max=strategies.SEED_MAX, help="Random seed (recorded in the manifest; null there for a selection that uses none, such as the criteria's top-n query).")]
+Out = Annotated[str, typer.Option("--out", callback=nonempty_path, help="Manifest to write (JSON; a CSV twin is written next to it).")]
 Outputs = Annotated[str, typer.Option("--outputs", help="PlannerOutputs file (activead.outputs/v1 .npz).")]
 OutputsOpt = Annotated[str | None, typer.Option("--outputs", help="PlannerOutputs file (activead.outputs/v1 .npz), for strategies that read planner outputs or embeddings.")]
 Force = Annotated[bool, typer.Option("--force", help="Use a --labeled manifest or --review made on another pool.")]

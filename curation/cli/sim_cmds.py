@@ -7,11 +7,12 @@ from typing import Annotated
 import typer
 
 from curation.cli.app import pool_app
+from curation.cli.common import nonempty_path
 
 
 @pool_app.command("build-sim")
 def build_sim(
-    out: Annotated[str, typer.Option("--out", help="Folder to write the dataset into (must not hold the version yet).")],
+    out: Annotated[str, typer.Option("--out", callback=nonempty_path, help="Folder to write the dataset into (must not hold the version yet).")],
     clips: Annotated[int, typer.Option("--clips", help="Number of 20 s clips (70/15/15 train/val/test).")] = 1000,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the towns, the traffic and the LiDAR noise.")] = 0,
     workers: Annotated[int, typer.Option("--workers", help="Worker processes for SUMO runs and LiDAR.")] = 1,

@@ -50,6 +50,10 @@ def build_default_pool(root: str, progress: bool = True) -> None:
     from curation.pool.default import COMPLETE_MARKER, DEFAULT_VERSION
 
     root = os.path.abspath(str(root))
+    if os.path.islink(root) and not os.path.exists(os.path.join(root, COMPLETE_MARKER)):
+        from curation.errors import PoolError  # someone's link: never removed, never built through
+        raise PoolError(f"is a symbolic link to {os.path.realpath(root)}, which holds no complete pool "
+                        f"({COMPLETE_MARKER}); remove the link or point it at a complete pool", path=root)
     if os.path.isdir(root) and not os.path.exists(os.path.join(root, COMPLETE_MARKER)):
         shutil.rmtree(root)
     with atomic_dir(root, exists="keep") as tmp:

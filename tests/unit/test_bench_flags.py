@@ -8,7 +8,14 @@ import sys
 
 import pytest
 
-from curation.benchmark import PRESETS, parse_eval_splits, parse_fractions, parse_gammas, parse_strategies
+from curation.benchmark import (
+    PRESETS,
+    parse_eval_splits,
+    parse_fractions,
+    parse_gammas,
+    parse_seeds,
+    parse_strategies,
+)
 from curation.errors import ActiveADError
 
 
@@ -30,6 +37,10 @@ def run_cli(*args):
     ("--gammas", "nan", "--gammas must be distinct finite numbers >= 0"),
     ("--gammas", "0.1234561,0.1234562", "--gammas must be distinct finite numbers >= 0"),  # one run name
     ("--gammas", "half", "--gammas must be comma-separated numbers"),
+    ("--seeds", "0,0", "--seeds must be distinct integers"),   # used to train, then break the folder for good
+    ("--seeds", "1.5", "--seeds must be comma-separated integers"),
+    ("--seeds", "-1", "--seeds must be distinct integers in [0, 4294967295]"),
+    ("--seeds", "99999999999999999999999", "--seeds must be distinct integers in [0, 4294967295]"),
 ])
 def test_bad_bench_flags_one_line(dataset, tmp_path, flag, value, needle):
     root, version, _ = dataset
@@ -51,6 +62,10 @@ def test_bad_engine_or_jobs_is_refused_before_the_pool_opens(tmp_path, args, nee
     r = run_cli("bench", "--dataroot", str(tmp_path / "missing"), "--version", "v1.0-mini", "--out",
                 str(tmp_path / "b"), *args)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and needle in r.stderr, r.stderr
+
+
+def test_parse_seeds_keeps_the_order():
+    assert parse_seeds("2, 0,1") == (2, 0, 1) and parse_seeds("4294967295") == (4294967295,)
 
 
 def test_parsers_accept_good_values(pool):

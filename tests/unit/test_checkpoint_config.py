@@ -116,3 +116,27 @@ def test_an_option_out_of_bounds_fails_as_the_planner_is_built(planner, options,
 def test_options_inside_the_bounds_build():
     assert get_planner("lidar-bev", epochs=1, lr=1, history_step_s=0.25).config.lr == 1
     assert get_planner("ego-mlp", hidden=4096).config.hidden == 4096
+
+
+@pytest.mark.parametrize("config,message", [
+    ("[" * 100_000 + "]" * 100_000, "field 'config' is not JSON (maximum recursion depth"),
+    ('{"hidden": ' + "9" * 5000 + "}", "field 'config' is not JSON (Exceeds the limit"),
+])
+def test_a_config_too_deep_or_too_long_is_one_line(tmp_path, config, message):
+    path = _write(tmp_path / "ck.pt", "ego-mlp", config)
+    with pytest.raises(ActiveADError) as e:
+        get_planner("ego-mlp").load(path)
+    assert str(e.value).startswith(path) and message in str(e.value) and "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("state,message", [
+    ({5: torch.zeros(1)}, "field 'state': entry 5 holds a torch.float32 tensor"),
+    ({"net.0.weight": 3}, "field 'state': entry \"net.0.weight\" holds int"),
+    ({"net.0.weight": torch.zeros(2, dtype=torch.complex64)}, "holds a torch.complex64 tensor"),
+])
+def test_a_state_of_other_keys_or_values_is_one_line(tmp_path, state, message):
+    """An int key used to be an AttributeError from torch; a complex tensor loaded with a warning."""
+    path = _write(tmp_path / "ck.pt", "ego-mlp", {"hidden": 64}, state)
+    with pytest.raises(CheckpointConfigError) as e:
+        get_planner("ego-mlp").load(path)
+    assert str(e.value).startswith(path) and message in str(e.value) and "\n" not in str(e.value)

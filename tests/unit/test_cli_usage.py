@@ -11,6 +11,13 @@ CASES = [
     (["bench"], ["activead bench: error:", "Missing option '--out'"]),
     (["loop", "--nope"], ["activead loop: error:", "No such option: --nope"]),
     (["nosuch"], ["activead: error:", "No such command 'nosuch'"]),
+    # an empty --out names the current folder: `manifest export --out ''` used to replace it
+    *[(cmd + ["--out", ""], ["error:", "'--out'", "an empty path names the current folder"]) for cmd in (
+        ["manifest", "export", "m.json"], ["loop"], ["curate"], ["bench"], ["select", "random", "--n", "3"],
+        ["train", "--planner", "ego-mlp", "--all"], ["pool", "build-sim"], ["import-vad", "--results", "r", "--infos", "i"])],
+    (["select", "random", "--n", "3", "--seed", "-1", "--out", "m.json"], ["'--seed'", "greater than or equal to 0"]),
+    (["loop", "--out", "r", "--seed", "4294967296"], ["'--seed'", "less than or equal to 4294967295"]),
+    (["import-vad", "--results", "r", "--infos", "i", "--out", "o.npz", "--score-min", "nan"], ["'--score-min'"]),
 ]
 
 

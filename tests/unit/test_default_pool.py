@@ -43,3 +43,19 @@ def test_the_build_marker_is_read_as_plain_words_only(tmp_path):
         assert all(v.isdigit() for v in sim_build_params(str(tmp_path)).values())
     marker.write_bytes(b"\xff\xfe not utf-8")
     assert sim_build_params(str(tmp_path)) == {}
+
+
+def test_a_linked_default_pool_without_a_complete_pool_is_one_line_and_kept(tmp_path):
+    """A symlink at the default pool's place (a pool on another disk, not yet built there) used to
+    crash in rmtree; it is named, never removed and never built through."""
+    from curation.sim import build_default_pool
+    target = tmp_path / "elsewhere"
+    target.mkdir()
+    (target / "mine.txt").write_text("x")
+    link = tmp_path / "pools" / "default"
+    link.parent.mkdir()
+    link.symlink_to(target)
+    with pytest.raises(PoolError, match=r"is a symbolic link to .*elsewhere, which holds no complete pool") as e:
+        build_default_pool(str(link), progress=False)
+    assert "\n" not in str(e.value)
+    assert link.is_symlink() and os.listdir(target) == ["mine.txt"]

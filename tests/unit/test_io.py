@@ -283,3 +283,36 @@ def test_outputs_positions_beyond_ten_km_are_refused(tmp_path, key):
     np.savez(p, **v)
     with pytest.raises(OutputsError, match=rf"key '{key}': 3e\+38 m at index 1, beyond the 10000 m"):
         load_outputs(p)
+
+
+def test_an_empty_path_is_refused_and_the_current_folder_kept(tmp_path, monkeypatch):
+    """``atomic_dir('')`` used to publish over (and first remove) the current folder."""
+    (tmp_path / "keep").write_text("x")
+    monkeypatch.chdir(tmp_path)
+    for write in (lambda: atomic_write_bytes("", b"x"), lambda: atomic_dir("").__enter__(),
+                  lambda: atomic_dir(" ").__enter__()):
+        with pytest.raises(WriteError, match="an empty path"):
+            write()
+    assert sorted(os.listdir(tmp_path)) == ["keep"]
+
+
+def test_atomic_dir_never_replaces_the_folder_it_runs_in(tmp_path, monkeypatch):
+    (tmp_path / "run" / "sub").mkdir(parents=True)
+    monkeypatch.chdir(tmp_path / "run" / "sub")
+    for target in (tmp_path / "run", tmp_path / "run" / "sub", "."):
+        with pytest.raises(WriteError, match="is the current folder or holds it"):
+            with atomic_dir(str(target)):
+                pass
+    assert os.path.isdir(tmp_path / "run" / "sub")
+
+
+def test_a_fifo_or_device_at_the_target_is_refused_not_replaced(tmp_path):
+    """(A FIFO stands for /dev/null, which the rename replaced when run as root: not tried here.)"""
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    with pytest.raises(WriteError, match="exists and is not a regular file"):
+        atomic_write_bytes(str(fifo), b"x")
+    with pytest.raises(WriteError, match="exists and is not a regular file"):
+        with atomic_path(str(fifo)):
+            pass
+    assert os.path.exists(fifo) and not os.path.isfile(fifo)

@@ -135,3 +135,17 @@ def test_an_unknown_clip_with_the_right_fingerprint_is_refused(pool, tmp_path):
     R.write_review(p, R.decide(r, "no-such-clip", "approve", reviewer="x"))
     with pytest.raises(R.ReviewError, match="field 'clips.no-such-clip'"):
         R.load_review(p, pool)
+
+
+@pytest.mark.parametrize("text,needle", [
+    ('{"decisions": ' + "9" * 5000 + "}", "Exceeds the limit"),   # used to name no file
+    ("[" * 100_000, "maximum recursion depth"),
+    ("{", "Expecting property name"),
+])
+def test_a_review_file_that_is_not_json_is_one_line_naming_it(tmp_path, text, needle):
+    from curation.review import ReviewError, read_review
+    p = tmp_path / "review.json"
+    p.write_text(text)
+    with pytest.raises(ReviewError) as e:
+        read_review(str(p))
+    assert str(e.value).startswith(f"{p}: not valid JSON") and needle in str(e.value) and "\n" not in str(e.value)

@@ -108,8 +108,8 @@ def test_adapter_names_the_file_sample_and_field_of_a_non_finite_value(tmp_path,
     good = pickled(results)
     for n in [n for n in sys.modules if n.startswith("mmdet3d")]:
         sys.modules.pop(n)
-    with pytest.raises(VADError, match=rf"^r\.pkl: sample 1 \('tok1'\) 'pts_bbox\.{key}' holds a non-finite value at "
-                                       rf"\({', '.join(map(str, index))},?\)$"):
+    with pytest.raises(VADError, match=rf"^r\.pkl: sample 1 \('tok1'\) 'pts_bbox\.{key}' holds {value} at "
+                                       rf"\({', '.join(map(str, index))},?\), not a finite number within ±1e\+06$"):
         vad_to_outputs(bad, _infos(2), "r.pkl", "i.pkl")
     assert vad_to_outputs(good, _infos(2), "r.pkl", "i.pkl")[0].agent_velocity is None
 
@@ -165,3 +165,39 @@ def test_infos_subset_keeps_structure(tmp_path):
     assert [r["token"] for r in back["infos"]] == ["tok1", "tok3", "tok5"]
     with pytest.raises(VADError, match="no sample"):
         infos_subset(infos, ["scene1", "scene9"])
+
+
+def _plain(n=2):
+    """Two VAD samples as plain arrays (what _np reads besides tensors and boxes)."""
+    return [{"pts_bbox": {"boxes_3d": np.zeros((n, 9)), "scores_3d": np.full(n, 0.5), "labels_3d": np.zeros(n),
+                          "trajs_3d": np.zeros((n, 6, 12)), "ego_fut_preds": np.zeros((3, 6, 2))}} for _ in range(2)]
+
+
+@pytest.mark.parametrize("where,key,value,message", [
+    ("pts_bbox", "trajs_3d", np.zeros((2, 0)), r"sample 1 \('tok1'\) field 'pts_bbox\.trajs_3d' holds no modes"),
+    ("pts_bbox", "trajs_3d", np.zeros(26), r"sample 1 \('tok1'\) field 'pts_bbox\.trajs_3d' \(shape \(26,\)\) does not fit"),
+    ("pts_bbox", "traj_scores", np.zeros(10), r"field 'pts_bbox\.traj_scores' \(shape \(10,\)\) does not fit"),
+    ("pts_bbox", "boxes_3d", np.zeros((2, 2)), r"field 'pts_bbox\.boxes_3d' has 2 columns, expected 7 or 9"),
+    ("pts_bbox", "labels_3d", np.array([0.0, np.nan]), r"sample 1 'labels_3d' holds nan, not a class 0\.\.9"),
+    ("pts_bbox", "labels_3d", np.array([0.0, 2.5]), r"'labels_3d' holds 2\.5, not a class"),
+    ("pts_bbox", "scores_3d", np.array(["a", "b"]), r"field 'pts_bbox\.scores_3d' .*does not fit"),
+    ("pts_bbox", "ego_fut_preds", np.full((3, 6, 2), 1e300), r"'pts_bbox\.ego_fut_preds' holds 1e\+300 at \(0, 0, 0\)"),
+    ("info", "lidar2ego_rotation", "abcd", r"^i\.pkl: infos record 1 \('tok1'\) field 'lidar2ego_rotation' is not a unit"),
+    ("info", "lidar2ego_rotation", [1.0, 0.0, 0.0], r"infos record 1 \('tok1'\) field 'lidar2ego_rotation' is not a unit"),
+    ("info", "lidar2ego_rotation", [1e308, 1e308, 0.0, 0.0], r"field 'lidar2ego_rotation' is not a unit quaternion"),
+    ("info", "lidar2ego_translation", [0.0, "x", 1.0], r"field 'lidar2ego_translation' is not 3 finite numbers"),
+    ("info", "timestamp", "1001", r"^i\.pkl: infos record 1 \('tok1'\) field 'timestamp' is '1001', not a finite number"),
+    ("info", "token", "tok0", r"^i\.pkl: infos records 0 and 1 share the token 'tok0'$"),
+])
+def test_import_vad_names_the_file_sample_and_field_of_a_bad_value(where, key, value, message):
+    """Each of these used to be a traceback (ZeroDivisionError, TypeError), a message naming nothing
+    (numpy's reshape or unpack error), numpy warnings, or a silent acceptance (duplicate tokens)."""
+    import warnings
+    results, infos = _plain(), _infos(2)
+    (results[1]["pts_bbox"] if where == "pts_bbox" else infos["infos"][1])[key] = value
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")   # no numpy warning on the way to the error
+        with pytest.raises(VADError, match=message) as e:
+            vad_to_outputs(results, infos, "r.pkl", "i.pkl")
+    assert "\n" not in str(e.value)
+    vad_to_outputs(_plain(), _infos(2), "r.pkl", "i.pkl")   # the same samples, unchanged, import
