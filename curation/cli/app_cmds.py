@@ -107,7 +107,7 @@ def view(clip: Annotated[str, typer.Option("--clip", help="Clip id (scene token)
          labels: Annotated[bool, typer.Option("--labels/--no-labels", help="Draw the clip's label boxes (reveals them through the Oracle).")] = False,
          dataroot: DataRoot = None, version: Version = None, splits: Splits = None, split: Split = None,
          host: Host = "127.0.0.1", port: Port = None,
-         seconds: Annotated[float, typer.Option("--seconds", help="Stop after this many seconds (0: until Ctrl-C).")] = 0.0):
+         seconds: Annotated[float, typer.Option("--seconds", min=0.0, max=1e7, help="Stop after this many seconds (0: until Ctrl-C).")] = 0.0):
     """Open the 3D viewer of one clip (viser): ego, recorded and planned trajectories, agents, LiDAR."""
     from curation.viz.scene3d import ClipViewer
 

@@ -18,6 +18,8 @@ CASES = [
     (["select", "random", "--n", "3", "--seed", "-1", "--out", "m.json"], ["'--seed'", "greater than or equal to 0"]),
     (["loop", "--out", "r", "--seed", "4294967296"], ["'--seed'", "less than or equal to 4294967295"]),
     (["import-vad", "--results", "r", "--infos", "i", "--out", "o.npz", "--score-min", "nan"], ["'--score-min'"]),
+    (["view", "--seconds", "nan"], ["'--seconds'"]),   # used to serve forever
+    (["view", "--seconds", "-1"], ["'--seconds'", "greater than or equal to 0"]),
 ]
 
 
