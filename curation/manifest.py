@@ -329,6 +329,8 @@ def read_manifest(path: str) -> Manifest:
     from curation.errors import PoolError
     from curation.pool.jsontable import load_json
 
+    if os.path.isdir(path):
+        raise ManifestError(f"{path}: is a directory, not a manifest file")
     if not os.path.isfile(path):
         raise ManifestError(f"{path}: manifest file not found")
     try:  # standard JSON only; malformed, nested too deep or not UTF-8 is one line

@@ -159,7 +159,11 @@ def evaluate(outputs: Annotated[str, typer.Option("--outputs", help="activead.ou
     if not (rows >= 0).any():
         raise ActiveADError(f"{outputs}: none of its {o.n_frames} frames belongs to split '{split}'")
     clips = list(dict.fromkeys(sp.frames["clip_id"].to_numpy()[rows[rows >= 0]]))
-    labels = Oracle(pool).labels(clips)
+    oracle = Oracle(pool)
+    if not all(oracle.is_free(c) for c in clips):  # the train split's labels are what the loop pays for
+        raise ActiveADError(f"--split {split}: evaluate reads the labels of a held-out split "
+                            f"({', '.join(sorted(oracle.free_splits))}); those of '{split}' are bought through the loop")
+    labels = oracle.labels(clips)
     res = run(sp.subset(clips), o, labels, metric=metric)
     from curation.metrics_perception import format_perception, perception_metrics
     res["perception"] = perception_metrics(o, labels)  # detection AP / TP errors, motion minADE/minFDE/MR

@@ -65,7 +65,7 @@ def test_train_predict_evaluate(dataset, tmp_path):
     # train labels are not free
     o3 = str(tmp_path / "o3.npz")
     _ok(["predict", "--checkpoint", ck, "--split", "train", "--out", o3, "--no-progress", *pa])
-    with pytest.raises(ActiveADError, match="not been revealed"):
+    with pytest.raises(ActiveADError, match="--split train: evaluate reads the labels of a held-out split"):
         runner.invoke(app, ["evaluate", "--outputs", o3, "--split", "train", *pa], catch_exceptions=False)
 
 

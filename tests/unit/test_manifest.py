@@ -206,3 +206,11 @@ def test_vaal_manifest_with_embeddings_is_reported_not_re_runnable(pool, tmp_pat
     write_manifest(path, m)
     ok, msg = verify_manifest(read_manifest(path), pool, path=path)
     assert not ok and msg == "cannot be re-run: strategy vaal needs sensors, which a manifest does not carry", msg
+
+
+def test_a_folder_or_a_missing_file_given_as_a_manifest_is_named_for_what_it_is(tmp_path):
+    from curation.manifest import read_manifest
+    with pytest.raises(ManifestError, match=r": is a directory, not a manifest file$"):
+        read_manifest(str(tmp_path))          # `--labeled /tmp` used to say "manifest file not found"
+    with pytest.raises(ManifestError, match=r": manifest file not found$"):
+        read_manifest(str(tmp_path / "none.json"))

@@ -296,3 +296,21 @@ def test_cli_evaluate_metric(dataset, pool, tmp_path):
     with pytest.raises(ActiveADError, match="--metric must be one of vad, geometric, got 'exact'"):
         runner.invoke(app, [*args, "--metric", "exact"], catch_exceptions=False)
     assert "metric vad" in runner.invoke(app, args).output     # the default
+
+
+def test_evaluate_on_the_train_split_says_why_it_refuses(dataset, pool, tmp_path):
+    """It used to end in the Oracle's 'call Oracle.reveal first', which a command line cannot do."""
+    from typer.testing import CliRunner
+
+    import curation.cli  # noqa: F401  (registers the commands)
+    from curation.cli.app import app
+    from curation.outputs import save_outputs
+
+    root, version, _ = dataset
+    train = pool.split("train")
+    path = str(tmp_path / "o.npz")
+    save_outputs(path, _outputs(train, np.repeat(train.ego_fut[:, None], 3, 1).astype(np.float32)))
+    r = CliRunner().invoke(app, ["evaluate", "--outputs", path, "--dataroot", root, "--version", version,
+                                 "--split", "train"])
+    assert r.exit_code != 0
+    assert "--split train: evaluate reads the labels of a held-out split (test, val)" in str(r.exception)
