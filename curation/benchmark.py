@@ -23,6 +23,7 @@ import numpy as np
 import pandas as pd
 
 from curation.errors import ActiveADError
+from curation.io import input_file
 from curation.loop import PERCEPTION_FILE, LoopConfig, budgets, fit_seed, plans_only, realised_cost, run_loop
 from curation.oracle import Oracle
 from curation.outputs import load_outputs, save_outputs
@@ -134,8 +135,7 @@ def read_results(folders) -> pd.DataFrame:
     parts = []
     for d in folders:
         path = os.path.join(d, RESULTS_FILE)
-        if not os.path.exists(path):
-            raise ActiveADError(f"{path}: file not found")
+        input_file(path, ActiveADError, "file")
         try:
             parts.append(pd.read_parquet(path))
         except Exception as e:  # Arrow's errors for a corrupt or foreign file: one line naming it

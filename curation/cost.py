@@ -26,13 +26,13 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
-import os
 from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
 
 from curation.errors import SelectionError
+from curation.io import input_file
 from curation.select.criteria import EPS_A
 
 UNITS = ("clips", "frames", "boxes", "cost")
@@ -41,6 +41,7 @@ FILLS = ("ratio", "score")
 DEFAULT_FILL = "ratio"
 #: a detection counts as a box to label from this score up (the criteria's εa)
 BOX_SCORE = EPS_A
+MAX_COST = 1e12  # a per-clip cost above this is a typo, and sums of 1e308 overflow to inf
 _TOL = 1e-9  # relative slack of "fits" for float costs (sums of CSV costs)
 
 
@@ -71,8 +72,8 @@ class CostModel:
         if self.unit != "cost" and (self.constant is not None or self.csv is not None):
             raise CostError(f"--cost-csv and --cost-constant go with --budget-unit cost, not {self.unit}")
         if self.constant is not None and not (isinstance(self.constant, int | float)
-                                              and math.isfinite(self.constant) and self.constant > 0):
-            raise CostError(f"--cost-constant must be a finite number > 0, got {self.constant}")
+                                              and math.isfinite(self.constant) and 0 < self.constant <= MAX_COST):
+            raise CostError(f"--cost-constant must be a number in (0, {MAX_COST:g}], got {self.constant}")
 
     @property
     def integral(self) -> bool:
@@ -119,19 +120,21 @@ class CostModel:
 
 def read_cost_csv(path: str, pool) -> pd.Series:
     """A user's cost table ``clip_id,cost`` (a header row; other columns ignored) as a Series indexed
-    by clip id. A missing column, a clip not in ``pool``, a repeated clip, or a cost that is not a
-    finite number >= 0 is a :class:`CostError` naming the file, the line, the field and the value."""
-    if not os.path.isfile(path):
-        raise CostError(f"{path}: cost CSV not found")
+    by clip id; a UTF-8 byte-order mark is allowed. A missing or repeated column, a clip not in
+    ``pool``, a repeated clip, or a cost that is not a number in [0, MAX_COST] is a
+    :class:`CostError` naming the file, the line, the field and the value."""
+    input_file(path, CostError, "cost CSV")
     known = pool.clip_slices
     ids, vals = [], []
     try:
-        with open(path, encoding="utf-8", newline="") as f:
+        with open(path, encoding="utf-8-sig", newline="") as f:
             rows = csv.reader(f)
             header = [h.strip() for h in next(rows, [])]
             for col in ("clip_id", "cost"):
                 if col not in header:
                     raise CostError(f"{path}: column '{col}' is missing (header: {','.join(header)[:80]!r})")
+                if header.count(col) > 1:
+                    raise CostError(f"{path}: line 1: column '{col}' appears {header.count(col)} times")
             ci, vi = header.index("clip_id"), header.index("cost")
             seen: set[str] = set()
             for line, row in enumerate(rows, start=2):
@@ -148,8 +151,9 @@ def read_cost_csv(path: str, pool) -> pd.Series:
                     v = float(raw)
                 except ValueError:
                     v = math.nan
-                if not math.isfinite(v) or v < 0:
-                    raise CostError(f"{path}: line {line}: field 'cost': {raw[:40]!r} is not a finite number >= 0")
+                if not 0 <= v <= MAX_COST:  # NaN fails too
+                    raise CostError(f"{path}: line {line}: field 'cost': {raw[:40]!r} is not a number in "
+                                    f"[0, {MAX_COST:g}]")
                 seen.add(cid)
                 ids.append(cid)
                 vals.append(v)

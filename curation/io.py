@@ -44,6 +44,22 @@ def _umask() -> int:
     return mask
 
 
+def input_file(path: str, error: type[ActiveADError], what: str) -> None:
+    """Refuse, before anything opens it, a path to read that is missing, a directory, or not a regular
+    file (a FIFO would block the reader forever, a device never end): one ``error`` naming the path
+    and ``what`` was expected there ("manifest file", "checkpoint"). A symlink is followed."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise error(f"{path}: {what} not found") from None
+    except OSError as e:
+        raise error(f"{path}: cannot read ({e.strerror})") from None
+    if stat.S_ISDIR(mode):
+        raise error(f"{path}: is a directory, not a {what}")
+    if not stat.S_ISREG(mode):
+        raise error(f"{path}: is a FIFO, device or socket, not a {what}")
+
+
 def _check_target(path: str) -> str:
     """The absolute target path, refusing an empty path, a directory there, and anything there that
     is not a regular file or a symlink (a device such as /dev/null, a FIFO, a socket: the rename

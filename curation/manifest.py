@@ -237,6 +237,7 @@ def manifest_from_dict(d, path: str = "<manifest>") -> Manifest:
     if not strategy:
         raise ManifestError(f"{path}: field 'strategy' is empty")
     params = _need(d, "params", dict, path)
+    _check_params(params, strategy, path)
     seed = d.get("seed")
     if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool)):
         raise ManifestError(f"{path}: field 'seed': expected int or null, got {json.dumps(seed)}")
@@ -327,12 +328,10 @@ def _check_cost(cost, selected: list, path: str) -> None:
 def read_manifest(path: str) -> Manifest:
     """Read and validate a manifest JSON file."""
     from curation.errors import PoolError
+    from curation.io import input_file
     from curation.pool.jsontable import load_json
 
-    if os.path.isdir(path):
-        raise ManifestError(f"{path}: is a directory, not a manifest file")
-    if not os.path.isfile(path):
-        raise ManifestError(f"{path}: manifest file not found")
+    input_file(path, ManifestError, "manifest file")
     try:  # standard JSON only; malformed, nested too deep or not UTF-8 is one line
         d = load_json(path, "manifest file")
     except PoolError as e:
@@ -370,6 +369,29 @@ def _file(rec: dict, base_dir: str | None) -> str:
     """The path of a recorded file; a relative one is relative to the manifest's folder."""
     p = rec["path"]
     return p if os.path.isabs(p) or base_dir is None else os.path.join(base_dir, p)
+
+
+def _check_params(params: dict, strategy: str, path: str) -> None:
+    """The recorded parameters read as the recorded strategy's own (types, bounds, choices), and
+    ``n`` and ``tau_c`` as numbers, so that a bad value is one ManifestError naming the file here,
+    not an error without it in a re-run. An unknown strategy is left to :func:`verify_manifest`."""
+    from curation import strategies
+    from curation.errors import SelectionError
+
+    n, tau_c = params.get("n"), params.get("tau_c")
+    if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n < 0):
+        raise ManifestError(f"{path}: field 'params.n': expected an int >= 0, got {json.dumps(n)[:40]}")
+    if tau_c is not None and (isinstance(tau_c, bool) or not isinstance(tau_c, int | float)
+                              or not math.isfinite(tau_c) or tau_c < 0):
+        raise ManifestError(f"{path}: field 'params.tau_c': expected a number >= 0, got {json.dumps(tau_c)[:40]}")
+    try:
+        strat = strategies.get(strategy.removeprefix(LOOP_PREFIX))
+    except SelectionError:
+        return
+    try:
+        strat.params.from_dict(params)
+    except SelectionError as e:
+        raise ManifestError(f"{path}: field 'params': {e}") from None
 
 
 def _open_pool(manifest: Manifest, pool=None):

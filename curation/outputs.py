@@ -15,7 +15,7 @@ import numpy as np
 from numpy.lib import format as npformat
 
 from curation.errors import OutputsError
-from curation.io import atomic_file
+from curation.io import atomic_file, input_file
 
 SCHEMA = "activead.outputs/v1"
 OPTIONAL = ("embedding", "agent_velocity")  # keys a file may leave out
@@ -174,7 +174,11 @@ def validate(o: PlannerOutputs, where: str = "PlannerOutputs") -> None:
         if bad.any():
             err("agent_class", f"value {o.agent_class[_first_bad(bad)]} at index {_first_bad(bad)} "
                                f"(0 vehicle, 1 pedestrian, 2 cyclist)")
-        bad = (o.agent_mode_prob < -PROB_TOL).any(axis=1) | (np.abs(o.agent_mode_prob.sum(axis=1) - 1) > PROB_TOL)
+        neg = o.agent_mode_prob < -PROB_TOL
+        if neg.any():
+            i, k = np.argwhere(neg)[0]
+            err("agent_mode_prob", f"row {i} mode {k} is {o.agent_mode_prob[i, k]:g}, a probability below 0")
+        bad = np.abs(o.agent_mode_prob.sum(axis=1) - 1) > PROB_TOL
         if bad.any():
             i = _first_bad(bad)
             err("agent_mode_prob", f"row {i} sums to {o.agent_mode_prob[i].sum():.6f}, expected 1 ± {PROB_TOL}")
@@ -236,10 +240,7 @@ def _check_members(path: str, zf: zipfile.ZipFile, cap: int) -> None:
 
 def load_outputs(path: str) -> PlannerOutputs:
     """Read and validate an ``activead.outputs/v1`` file (bounded: see :func:`_check_members`)."""
-    if not os.path.exists(path):
-        raise OutputsError(f"{path}: file not found")
-    if os.path.isdir(path):
-        raise OutputsError(f"{path}: is a directory, not an activead.outputs/v1 .npz")
+    input_file(path, OutputsError, "planner outputs file (activead.outputs/v1 .npz)")
     try:
         with open(path, "rb") as f:
             head = f.read(6)

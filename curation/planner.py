@@ -194,13 +194,13 @@ class CheckedFitted(_Checked):
 def read_checkpoint(path: str) -> dict:
     """A checkpoint file as a dict, read with ``torch.load(..., weights_only=True)``; a missing or
     unreadable file raises an ActiveADError naming it."""
-    import os
 
     import torch
 
     from curation.errors import ActiveADError
-    if not os.path.exists(path):
-        raise ActiveADError(f"{path}: checkpoint not found")
+    from curation.io import input_file
+
+    input_file(path, ActiveADError, "checkpoint")
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:

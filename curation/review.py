@@ -26,6 +26,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 from curation.errors import ActiveADError, SelectionError
+from curation.io import input_file
 
 SCHEMA = "activead.review/v1"
 DECISIONS = ("approve", "reject", "defer")
@@ -195,8 +196,7 @@ def review_from_dict(d, path: str = "<review>") -> Review:
 
 def read_review(path: str) -> Review:
     """Read and validate a review file (bounded size, plain JSON: nothing in it can run)."""
-    if not os.path.isfile(path):
-        raise ReviewError(f"{path}: review file not found")
+    input_file(path, ReviewError, "review file")
     if os.path.getsize(path) > MAX_BYTES:
         raise ReviewError(f"{path}: {os.path.getsize(path)} bytes is too large for a review")
     try:

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import _compat_pickle
 import io
-import os
 import pickle
 import re
 import warnings
@@ -31,6 +30,7 @@ from collections import OrderedDict
 import numpy as np
 
 from curation.errors import ActiveADError
+from curation.io import input_file
 
 MAX_OPS = 200_000_000       # opcodes per file
 MAX_DEPTH = 100             # nesting levels of the loaded object
@@ -454,8 +454,7 @@ def loads(data: bytes, where: str = "<pickle>", error: type[ActiveADError] = Uns
 
 def load(path: str, error: type[ActiveADError] = UnsafePickleError):
     """Read an untrusted pickle file through :class:`SafeUnpickler`."""
-    if not os.path.isfile(path):
-        raise error(f"{path}: {'is a directory, not a pickle' if os.path.isdir(path) else 'file not found'}")
+    input_file(path, error, "pickle")
     try:
         with open(path, "rb") as f:
             data = f.read()

@@ -322,12 +322,10 @@ def covered_clips(pool, outputs, labeled=()) -> list[str]:
 
 def read_results(path: str) -> pd.DataFrame:
     """A bench ``results.parquet`` (strategy, budget, seed, metric, value), validated."""
-    import os
-
+    from curation.io import input_file
     from curation.viz.charts import check_results
 
-    if not os.path.exists(path):
-        raise NotebookArgError(f"{path}: results file not found")
+    input_file(path, NotebookArgError, "results file")
     try:
         df = pd.read_parquet(path)
     except Exception as e:

@@ -356,6 +356,8 @@ CASES = [
     Case("outputs-compression-bomb", [*EVAL, "{case}/o.npz"], "compression bomb", _outputs_bomb, out=None),
     Case("outputs-pickled-member", [*EVAL, "{case}/o.npz"], "not a plain numeric", _outputs_object, out=None),
     Case("outputs-directory", [*EVAL, "{case}/o.npz"], "is a directory", _outputs_dir, out=None),
+    Case("outputs-fifo", [*EVAL, "{case}/o.npz"], "is a FIFO, device or socket, not a planner outputs file",
+         lambda c, ds: os.mkfifo(os.path.join(c, "o.npz")), out=None),  # opening it blocked forever
     # writes
     Case("out-is-directory", [*SELECT, "{case}/outdir"], "is a directory", lambda c, ds: os.makedirs(f"{c}/outdir"),
          out=None),

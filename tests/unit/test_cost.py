@@ -4,6 +4,7 @@ fill, the clips unit unchanged, and the bad inputs through the CLI (one line, ex
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pandas as pd
@@ -252,17 +253,33 @@ def test_read_cost_csv_errors(pool, tmp_path):
     cid = pool.clip_ids[0]
     cases = {
         "unknown.csv": ("clip_id,cost\nnot-a-clip,3\n", "field 'clip_id': 'not-a-clip' is not a clip of this pool"),
-        "nan.csv": (f"clip_id,cost\n{cid},nan\n", "field 'cost': 'nan' is not a finite number >= 0"),
-        "neg.csv": (f"clip_id,cost\n{cid},-2\n", "field 'cost': '-2' is not a finite number >= 0"),
+        "nan.csv": (f"clip_id,cost\n{cid},nan\n", "field 'cost': 'nan' is not a number in [0, 1e+12]"),
+        "neg.csv": (f"clip_id,cost\n{cid},-2\n", "field 'cost': '-2' is not a number in [0, 1e+12]"),
+        "huge.csv": (f"clip_id,cost\n{cid},1e308\n", "line 2: field 'cost': '1e308' is not a number in [0, 1e+12]"),
         "nocol.csv": (f"clip_id,price\n{cid},2\n", "column 'cost' is missing"),
         "twice.csv": (f"clip_id,cost\n{cid},2\n{cid},3\n", "appears twice"),
+        "twocols.csv": (f"clip_id,cost,cost\n{cid},2,3\n", "line 1: column 'cost' appears 2 times"),
     }
     for name, (text, msg) in cases.items():
         p = tmp_path / name
         p.write_text(text)
         with pytest.raises(CostError, match="^" + str(p).replace(".", r"\.") + ".*" + msg.replace("(", r"\(")
-                           .replace(")", r"\)").replace(".", r"\.")):
+                           .replace(")", r"\)").replace(".", r"\.").replace("[", r"\[").replace("+", r"\+")):
             read_cost_csv(str(p), pool)
+
+
+def test_read_cost_csv_takes_a_byte_order_mark_and_refuses_a_fifo(pool, tmp_path):
+    """A spreadsheet's UTF-8 export starts with a BOM (its header was 'column clip_id is missing');
+    a FIFO given as the table is refused before it is opened (the read would block forever)."""
+    cid = pool.clip_ids[0]
+    p = tmp_path / "bom.csv"
+    p.write_bytes(f"\ufeffclip_id,cost\n{cid},2.5\n".encode())
+    assert read_cost_csv(str(p), pool).to_dict() == {cid: 2.5}
+    os.mkfifo(tmp_path / "fifo.csv")
+    with pytest.raises(CostError, match=r"fifo\.csv: is a FIFO, device or socket, not a cost CSV$"):
+        read_cost_csv(str(tmp_path / "fifo.csv"), pool)
+    with pytest.raises(CostError, match=r"--cost-constant must be a number in \(0, 1e\+12\], got 1e\+308"):
+        CostModel(unit="cost", constant=1e308)
 
 
 # ----------------------------------------------------------------- the CLI: one line, exit 2
@@ -285,7 +302,7 @@ def test_bad_budgets_and_cost_files_are_one_line_errors(pool, outputs, tmp_path,
         (["select", "random", *base, "--budget-unit", "cost", "--cost-csv", str(unknown), "--budget", "5"],
          f"{unknown}: line 2: field 'clip_id': 'scene-9999' is not a clip of this pool"),
         (["select", "random", *base, "--budget-unit", "cost", "--cost-csv", str(nan), "--budget", "5"],
-         f"{nan}: line 2: field 'cost': 'NaN' is not a finite number >= 0"),
+         f"{nan}: line 2: field 'cost': 'NaN' is not a number in [0, 1e+12]"),
         (["select", "random", *base, "--budget-unit", "cost", "--cost-csv", str(nocol), "--budget", "5"],
          f"{nocol}: column 'clip_id' is missing"),
         (["select", "random", *base, "--budget-unit", "boxes", "--budget", "50"],

@@ -316,3 +316,34 @@ def test_a_fifo_or_device_at_the_target_is_refused_not_replaced(tmp_path):
         with atomic_path(str(fifo)):
             pass
     assert os.path.exists(fifo) and not os.path.isfile(fifo)
+
+
+def test_outputs_negative_mode_probability_is_named_as_such(tmp_path):
+    """A row [-0.5, 1.5, 0, ...] sums to 1: the message names the negative entry, not the sum."""
+    v = _valid(1)
+    prob = np.zeros((1, 6), np.float32)
+    prob[0, :2] = (-0.5, 1.5)
+    v.update(agent_offsets=np.array([0, 1], np.int64), agent_xy=np.zeros((1, 2), np.float32),
+             agent_score=np.full(1, 0.5, np.float32), agent_class=np.zeros(1, np.int8),
+             agent_traj=np.zeros((1, 6, 6, 2), np.float32), agent_mode_prob=prob)
+    p = str(tmp_path / "o.npz")
+    np.savez(p, **v)
+    with pytest.raises(OutputsError, match=r"key 'agent_mode_prob': row 0 mode 0 is -0\.5, a probability below 0$"):
+        load_outputs(p)
+
+
+def test_a_fifo_to_read_is_refused_before_it_is_opened(tmp_path):
+    """Opening a FIFO blocks until a writer comes (score --outputs FIFO hung forever)."""
+    from curation.io import input_file
+    from curation.manifest import ManifestError, read_manifest
+
+    fifo = tmp_path / "o.npz"
+    os.mkfifo(fifo)
+    with pytest.raises(OutputsError, match=r"o\.npz: is a FIFO, device or socket, not a planner outputs file"):
+        load_outputs(str(fifo))
+    with pytest.raises(ManifestError, match=r"o\.npz: is a FIFO, device or socket, not a manifest file$"):
+        read_manifest(str(fifo))
+    with pytest.raises(OutputsError, match=r"nope: planner outputs file \(activead\.outputs/v1 \.npz\) not found$"):
+        load_outputs(str(tmp_path / "nope"))
+    with pytest.raises(WriteError, match=r"/dev/null: is a FIFO, device or socket, not a x$"):
+        input_file("/dev/null", WriteError, "x")

@@ -140,6 +140,11 @@ def test_fingerprint_refused_unless_forced(pool, dataset, tmp_path):
     (lambda d: d["pool"].pop("fingerprint"), "field 'pool.fingerprint' is missing"),
     (lambda d: d.update(labeled=[d["selected"][0]["id"]]), "already labeled"),
     (lambda d: d.update(round=-1), "must be >= 0"),
+    (lambda d: d["params"].update(n="x"), "field 'params.n': expected an int >= 0, got \"x\""),
+    (lambda d: d["params"].update(tau_c="x"), "field 'params.tau_c': expected a number >= 0, got \"x\""),
+    (lambda d: d.update(strategy="activead", params={"n": 2, "gamma": "x"}),
+     "field 'params': params.gamma: expected float, got 'x'"),
+    (lambda d: d.update(strategy="activead", params={"n": 2, "gamma": -1}), "field 'params': --gamma must be"),
 ])
 def test_validation_names_file_field_value(pool, tmp_path, edit, message):
     path = str(tmp_path / "m.json")
