@@ -130,15 +130,14 @@ def checked_outputs(name: str, outputs, pool: Pool, clip_ids) -> PlannerOutputs:
         raise PlannerContractError(f"planner '{name}': predict() returned a {type(outputs).__name__}, "
                                    "not PlannerOutputs (curation.outputs)")
     clip_ids = list(clip_ids)
-    have = np.zeros(len(pool.frames), dtype=bool)
-    rows = pool.rows_for_tokens(outputs.sample_token)
-    have[rows[rows >= 0]] = True
-    short = [c for c in clip_ids if not have[pool.clip_slices[c]].all()]
-    if short:
-        sl = pool.clip_slices[short[0]]
+    got = pool.clips_covered(outputs.sample_token, clip_ids)
+    want = pool.clips.loc[clip_ids, "n_frames"].to_numpy() if clip_ids else np.zeros(0, np.int64)
+    short = np.flatnonzero(got < want)
+    if short.size:
+        i = int(short[0])
         raise PlannerContractError(
-            f"planner '{name}': predict() left out key frames of {len(short)} of the {len(clip_ids)} clips asked; "
-            f"first {short[0]} ({int(have[sl].sum())} of {sl.stop - sl.start} key frames)")
+            f"planner '{name}': predict() left out key frames of {short.size} of the {len(clip_ids)} clips asked; "
+            f"first {clip_ids[i]} ({int(got[i])} of {int(want[i])} key frames)")
     return outputs
 
 

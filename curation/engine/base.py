@@ -121,15 +121,6 @@ def reduce_scores(pool: Pool, frame_df: pd.DataFrame, candidates, p: ScoreParams
     return normalise_and_rank(aggregate_clips(frame_df, cands), p.alpha, p.beta, p.use)
 
 
-def check_unique_tokens(o: PlannerOutputs) -> None:
-    """The same error as frame_criteria for a sample token that appears twice."""
-    uniq, first, counts = np.unique(o.sample_token, return_index=True, return_counts=True)
-    if (counts > 1).any():
-        i = int(np.argmax(counts > 1))
-        raise OutputsError(f"outputs: key 'sample_token': '{uniq[i]}' appears {counts[i]} times "
-                           f"(first at index {first[i]})")
-
-
 def engine_selection(engine, pool: Pool, outputs_or_model, n: int, labeled=(), alpha: float = 1.0,
                      beta: float = 1.0, eps_a: float = EPS_A, delta_d: float = DELTA_D,
                      allow_fewer: bool = False, use=CRITERIA) -> Selection:

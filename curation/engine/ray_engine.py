@@ -26,7 +26,6 @@ from curation.engine.base import (
     ScoreParams,
     as_model,
     as_outputs,
-    check_unique_tokens,
     engine_selection,
     is_outputs,
     outputs_to_table,
@@ -36,7 +35,7 @@ from curation.engine.base import (
 from curation.errors import ActiveADError, PoolError
 from curation.outputs import PlannerOutputs
 from curation.pool import Pool, PoolSource, open_source
-from curation.select.criteria import CRITERIA, DELTA_D, EPS_A, frame_criteria
+from curation.select.criteria import CRITERIA, DELTA_D, EPS_A, check_unique_tokens, frame_criteria
 
 FRAME_COLUMNS = ["sample_token", "clip_id", "frame_idx", "DE", "SC", "AU"]
 DEFAULT_CONNECT_TIMEOUT_S = 10.0

@@ -139,6 +139,16 @@ class Pool:
         out[ok] = self._token_row.to_numpy()[idx[ok]]
         return out
 
+    def clips_covered(self, tokens, clip_ids) -> np.ndarray:
+        """(n,) int64: for each of ``clip_ids``, how many of its key frames are among ``tokens``
+        (tokens of other pools are ignored; a clip is covered when the count is its ``n_frames``)."""
+        have = np.zeros(len(self.frames) + 1, dtype=np.int64)
+        rows = self.rows_for_tokens(tokens)
+        have[rows[rows >= 0] + 1] = 1
+        csum = np.cumsum(have)
+        sl = [self.clip_slices[c] for c in clip_ids]
+        return np.array([csum[s.stop] - csum[s.start] for s in sl], dtype=np.int64)
+
     def with_tau_c(self, tau_c: float) -> Pool:
         """The same pool with categories recomputed for threshold ``tau_c``."""
         if tau_c < 0:

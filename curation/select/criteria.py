@@ -198,12 +198,8 @@ def frame_criteria(pool, outputs, eps_a: float = EPS_A, delta_d: float = DELTA_D
     command come from the pool (joined by sample token); frames of other datasets are dropped.
     """
     _check_params(eps_a, delta_d)
+    check_unique_tokens(outputs)
     tokens = outputs.sample_token
-    uniq, first, counts = np.unique(tokens, return_index=True, return_counts=True)
-    if (counts > 1).any():
-        i = int(np.argmax(counts > 1))
-        raise OutputsError(f"outputs: key 'sample_token': '{uniq[i]}' appears {counts[i]} times "
-                           f"(first at index {first[i]})")
     rows = pool.rows_for_tokens(tokens)
     keep = np.flatnonzero(rows >= 0)
     o = outputs if keep.size == outputs.n_frames else outputs.take(keep)
@@ -223,6 +219,15 @@ def _check_params(eps_a, delta_d):
         raise SelectionError(f"eps_a must be in [0, 1], got {eps_a}")
     if not np.isfinite(delta_d):
         raise SelectionError(f"delta_d must be finite, got {delta_d}")
+
+
+def check_unique_tokens(outputs) -> None:
+    """Refuse outputs whose ``sample_token`` (F,) holds a token twice: one OutputsError naming it."""
+    uniq, first, counts = np.unique(outputs.sample_token, return_index=True, return_counts=True)
+    if (counts > 1).any():
+        i = int(np.argmax(counts > 1))
+        raise OutputsError(f"outputs: key 'sample_token': '{uniq[i]}' appears {counts[i]} times "
+                           f"(first at index {first[i]})")
 
 
 def check_coverage(pool, frame_df: pd.DataFrame, candidates) -> None:

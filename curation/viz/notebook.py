@@ -311,13 +311,10 @@ def stderr(msg: str) -> None:
 
 def covered_clips(pool, outputs, labeled=()) -> list[str]:
     """Clip ids (pool order) whose every key frame is in ``outputs``, without the ``labeled`` ones."""
-    import numpy as np
-
-    have = np.zeros(len(pool.frames), dtype=bool)
-    rows = pool.rows_for_tokens(outputs.sample_token)
-    have[rows[rows >= 0]] = True
+    ids = list(pool.clip_slices)
+    full = pool.clips_covered(outputs.sample_token, ids) == pool.clips.loc[ids, "n_frames"].to_numpy()
     lab = set(map(str, labeled))
-    return [c for c, sl in pool.clip_slices.items() if c not in lab and have[sl].all()]
+    return [c for c, ok in zip(ids, full, strict=True) if ok and c not in lab]
 
 
 def read_results(path: str) -> pd.DataFrame:

@@ -101,6 +101,17 @@ def test_split_and_subset_views(pool):
         pool.split("nope")
 
 
+def test_clips_covered_counts_each_clips_key_frames_among_the_tokens(pool):
+    ids = list(pool.clips.index)
+    tok = pool.frames.sample_token.to_numpy()
+    a, b = (pool.clip_slices[c] for c in ids[:2])
+    some = [*tok[a], *tok[b.start:b.start + 5], tok[b.start], "not-a-token"]  # a repeat counts once
+    got = pool.clips_covered(some, ids)
+    assert got.tolist() == [a.stop - a.start, 5] + [0] * (len(ids) - 2)
+    assert pool.clips_covered(tok, ids).tolist() == pool.clips["n_frames"].tolist()
+    assert pool.clips_covered(tok, []).tolist() == []
+
+
 def test_fingerprint_is_stable_and_sensitive(pool, dataset):
     root, version, _ = dataset
     again = load_pool(root, version)
