@@ -72,7 +72,7 @@ class CostModel:
         if self.unit != "cost" and (self.constant is not None or self.csv is not None):
             raise CostError(f"--cost-csv and --cost-constant go with --budget-unit cost, not {self.unit}")
         if self.constant is not None and not (isinstance(self.constant, int | float)
-                                              and math.isfinite(self.constant) and 0 < self.constant <= MAX_COST):
+                                              and 0 < self.constant <= MAX_COST):  # NaN fails too
             raise CostError(f"--cost-constant must be a number in (0, {MAX_COST:g}], got {self.constant}")
 
     @property

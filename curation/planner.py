@@ -131,7 +131,7 @@ def checked_outputs(name: str, outputs, pool: Pool, clip_ids) -> PlannerOutputs:
                                    "not PlannerOutputs (curation.outputs)")
     clip_ids = list(clip_ids)
     got = pool.clips_covered(outputs.sample_token, clip_ids)
-    want = pool.clips.loc[clip_ids, "n_frames"].to_numpy() if clip_ids else np.zeros(0, np.int64)
+    want = pool.clips.loc[clip_ids, "n_frames"].to_numpy()
     short = np.flatnonzero(got < want)
     if short.size:
         i = int(short[0])
@@ -193,7 +193,6 @@ class CheckedFitted(_Checked):
 def read_checkpoint(path: str) -> dict:
     """A checkpoint file as a dict, read with ``torch.load(..., weights_only=True)``; a missing or
     unreadable file raises an ActiveADError naming it."""
-
     import torch
 
     from curation.errors import ActiveADError
