@@ -61,7 +61,8 @@ def pooled(folders) -> pd.DataFrame:
     except ActiveADError as e:
         raise ActiveADError(f"{e}") from None
     rows["budget"] = rows.budget.astype(float).round(6)
-    spread = rows.groupby(KEYS).value.agg(lambda v: float(np.nanmax(v) - np.nanmin(v)) if v.notna().any() else 0.0)
+    values = rows.groupby(KEYS).value  # max and min skip NaN; a group of NaN only spreads 0
+    spread = (values.max() - values.min()).fillna(0.0)
     if (spread > 1e-12).any():
         raise ActiveADError(f"rows differ between folders, first {spread[spread > 1e-12].index[0]}")
     return rows.drop_duplicates(KEYS).reset_index(drop=True)
@@ -119,9 +120,9 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     from curation.benchmark import parse_fractions, require_rows
     from curation.io import atomic_write_json
-    rows = pooled(args.folders)
+    budgets = parse_fractions(args.budgets, "--budgets")  # the arguments before the folders are read
     strategies = [s for s in args.strategies.split(",") if s]
-    budgets = parse_fractions(args.budgets, "--budgets")
+    rows = pooled(args.folders)
     require_rows(rows, ", ".join(args.folders), strategy=strategies, split=args.splits.split(","))
     result = {"curve": {}, "rows": []}
     for split in args.splits.split(","):

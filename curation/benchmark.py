@@ -681,17 +681,35 @@ def _fmt(mean, std):
     return f"{mean:.3f} ± {std:.3f}" if std is not None and math.isfinite(std) and std > 0 else f"{mean:.3f}"
 
 
+def rows_at(df: pd.DataFrame, by: list[str]):
+    """A lookup ``rows(budget, *key) -> positions``: the rows (ascending int64 positions, as a boolean
+    mask gives them) whose ``by`` columns equal ``key`` and whose budget is np.isclose to ``budget``.
+    One grouping of the frame, instead of a mask over every row per query."""
+    budgets = df.budget.astype(float).to_numpy()
+    at = pd.Series(np.arange(len(df))).groupby([*(df[c].to_numpy(dtype=object) for c in by), budgets],
+                                               sort=False).indices
+    known = np.unique(budgets[np.isfinite(budgets)])
+
+    def rows(budget: float, *key) -> np.ndarray:
+        parts = [at[k] for k in ((*key, u) for u in known[np.isclose(known, budget)]) if k in at]
+        return np.sort(np.concatenate(parts)).astype(np.int64) if parts else np.empty(0, np.int64)
+    return rows
+
+
 def _table(df: pd.DataFrame, strategies, metrics, budget_list) -> str:
+    """Markdown: a row per strategy × budget that has rows, a cell per metric: mean ± population std
+    over its rows (seeds)."""
     head = "| strategy | budget | " + " | ".join(metrics) + " |"
     lines = [head, "|" + "---|" * (2 + len(metrics))]
+    values = df.value.astype(float).to_numpy()
+    of_strategy, of_metric = rows_at(df, ["strategy"]), rows_at(df, ["strategy", "metric"])
     for s in strategies:
         for b in budget_list:
-            sub = df[(df.strategy == s) & np.isclose(df.budget.astype(float), b)]
-            if sub.empty:
+            if not len(of_strategy(b, s)):
                 continue
             cells = []
             for m in metrics:
-                v = sub[sub.metric == m].value.astype(float)
+                v = pd.Series(values[of_metric(b, s, m)])
                 cells.append(_fmt(v.mean() if len(v) else None, v.std(ddof=0) if len(v) > 1 else None))
             lines.append(f"| {s} | {b:.0%} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -701,12 +719,13 @@ def tables(results: pd.DataFrame, extra: dict, preset_budgets) -> dict[str, str]
     """The report's tables as markdown strings, keyed by name."""
     out = {}
     main = ["L2_1s", "L2_2s", "L2_3s", "L2_avg", "col_1s", "col_2s", "col_3s", "col_avg"]
-    t2 = [s for s in TABLE2 if s in set(results.strategy)]
+    present = set(results.strategy.unique())  # a set built once (an arrow column iterates slowly)
+    t2 = [s for s in TABLE2 if s in present]
     out["Table 2: strategies × budget (L2 m, collision %)"] = _table(results, t2, main, preset_budgets) + \
         "\n" + _table(results, ["full"], main, [1.0]).split("\n", 2)[-1]
-    t3 = [s for s in TABLE3 if s in set(results.strategy)]
+    t3 = [s for s in TABLE3 if s in present]
     out["Table 3: ablations"] = _table(results, t3, ["L2_avg", "col_avg"], preset_budgets)
-    gam = [s for s in sorted(set(results.strategy)) if s.startswith("ed-gamma")]
+    gam = [s for s in sorted(present) if s.startswith("ed-gamma")]
     lines = ["| γ | DS | DR | NS | NR | L2_avg | col_avg |", "|---|---|---|---|---|---|---|"]
     for s in gam:
         a = extra.get("allocation", {}).get(s, {})
@@ -821,15 +840,16 @@ def check_complete(results: pd.DataFrame, preset: Preset) -> list[str]:
     kind = results.get("evaluation", pd.Series("geometric", index=results.index))
     present = set(kind)
     first_kind = next((k for k in EVALUATIONS if k in present), sorted(present)[0] if present else "vad")
+    rows = results.assign(eval_split=ev)[(kind == first_kind).to_numpy()]
+    values, at = rows.value.to_numpy(), rows_at(rows, ["strategy", "seed", "metric", "eval_split"])
     for split in preset.eval_splits:
         for seed in preset.seeds:
             for s in preset.strategies:
                 for b in preset.budgets_of(s):
                     for m in main:
-                        v = results[(results.strategy == s) & (results.seed == seed) & np.isclose(results.budget, b)
-                                    & (results.metric == m) & (ev == split) & (kind == first_kind)].value
-                        if len(v) != 1 or not np.isfinite(float(v.iloc[0])):
-                            bad.append(f"{s} budget {b} seed {seed} {split} {m}: {list(v)}")
+                        v = values[at(b, s, seed, m, split)].tolist()
+                        if len(v) != 1 or not np.isfinite(float(v[0])):
+                            bad.append(f"{s} budget {b} seed {seed} {split} {m}: {v}")
     return bad
 
 
@@ -849,14 +869,14 @@ def appendix(results: pd.DataFrame, preset: Preset) -> dict[str, str]:
     per strategy × budget, mean ± std over seeds, and the 100 % planner; keyed by title."""
     out = {}
     p = results[results.evaluation == PERCEPTION]
-    order = [s for s in dict.fromkeys(TABLE2 + ABLATIONS + PLUS_ABLATIONS + tuple(preset.strategies))
-             if s in set(p.strategy)]
+    present = set(p.strategy.unique())
+    order = [s for s in dict.fromkeys(TABLE2 + ABLATIONS + PLUS_ABLATIONS + tuple(preset.strategies)) if s in present]
     for split in preset.eval_splits:
         sub = p[p.eval_split == split]
         if sub.empty:
             continue
         t = _table(sub, order, list(APPENDIX), preset.budgets)
-        if "full" in set(sub.strategy):
+        if (sub.strategy == "full").any():
             t += "\n" + _table(sub, ["full"], list(APPENDIX), [1.0]).split("\n", 2)[-1]
         out[f"Appendix: perception and prediction per strategy × budget [{split}]"] = t
     return out

@@ -315,7 +315,8 @@ class ActiveLearningLoop:
         cdir = os.path.join(self.cache_dir, self.cache_key(k, labeled)) if self.cache_dir else None
         # coreset measures distances to the labeled clips too, so it needs outputs on every train clip
         every = "embedding" in self.spec.needs
-        targets = self.train.clip_ids if every else [c for c in self.train.clip_ids if c not in set(labeled)]
+        labeled_set = set(labeled)
+        targets = self.train.clip_ids if every else [c for c in self.train.clip_ids if c not in labeled_set]
         out_name = "train.npz" if every else "unlabeled.npz"
         if cdir and os.path.exists(os.path.join(cdir, "metrics.json")):
             fitted = self.planner.load(os.path.join(cdir, "planner.ckpt"))

@@ -67,7 +67,8 @@ def _(args, ckpt_box, outputs_box, pool, train_button):
         from curation.planner import get_planner
 
         fitted = get_planner(args["planner"]).load(ckpt_box.value)
-        unl = [c for c in pool.clip_ids if c not in set(labeled)]
+        labeled_set = set(labeled)
+        unl = [c for c in pool.clip_ids if c not in labeled_set]
         outputs, source = nb.predict(fitted, pool, unl), ckpt_box.value  # progress on the app's console
     elif train_button.value:
         cache = args["cache"] or os.path.join(str(activead_home()), "app", "rounds")

@@ -157,7 +157,8 @@ def load_nuscenes(dataroot: str, version: str, splits_file: str | None = None,
     if lidar_sensors.empty:
         raise PoolError(f"no sensor with channel {LIDAR_CHANNEL}", path=path("sensor"), field="channel")
     lidar_cal = cal_df.loc[cal_df["sensor_token"].isin(lidar_sensors), "token"].to_numpy()
-    cal_by_token = {c["token"]: c for c in cal if c["token"] in set(lidar_cal)}
+    lidar_tokens = set(lidar_cal)
+    cal_by_token = {c["token"]: c for c in cal if c["token"] in lidar_tokens}
     _check_calibration(path("calibrated_sensor"), cal_by_token)
 
     # --- samples: scene membership and chain order -------------------------------------------

@@ -113,7 +113,8 @@ def coreset_selection(pool, outputs, n: int, labeled=(), seed: int = 0,
     """Coreset: k-center greedy over clip embeddings, the labeled clips as the existing centres."""
     cands = candidate_ids(pool, labeled)
     k = resolve_budget(n, len(cands), allow_fewer)
-    lab = [c for c in pool.clip_ids if c not in set(cands)]
+    unlabeled = set(cands)
+    lab = [c for c in pool.clip_ids if c not in unlabeled]
     ids = lab + cands
     emb = clip_embeddings(pool, outputs, ids)
     mask = np.zeros(len(ids), dtype=bool)

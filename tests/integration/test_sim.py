@@ -173,15 +173,6 @@ def test_lidar_points_fall_in_the_annotated_boxes(built):
     assert checked > 50 and seen_close > 5
 
 
-def test_same_seed_gives_identical_bytes(built, tmp_path):
-    out, _ = built
-    again = str(tmp_path / "again")
-    build_pool(again, clips=CLIPS, seed=3, workers=1, progress=False)  # other worker count, same bytes
-    a, b = _digests(out), _digests(again)
-    assert a.keys() == b.keys()
-    assert a == b
-
-
 def test_bad_arguments_are_domain_errors(tmp_path, built):
     from curation.errors import ActiveADError
 
@@ -199,14 +190,14 @@ def test_bad_arguments_are_domain_errors(tmp_path, built):
 
 
 def test_traffic_and_azimuths(built, tmp_path):
-    """The same seed with twice the demand and twice the LiDAR columns: the same runs, more agents
-    around the ego, more returns per sweep, both recorded."""
+    """The same seed with twice the demand and twice the LiDAR columns (half the clips, for time):
+    more agents around the ego, more returns per sweep, both recorded."""
     out, base = built
     dense = str(tmp_path / "dense")
-    s = build_pool(dense, clips=CLIPS, seed=3, workers=2, progress=False, traffic=2.0, azimuths=360)
+    s = build_pool(dense, clips=CLIPS // 2, seed=3, workers=2, progress=False, traffic=2.0, azimuths=360)
     assert (s["traffic"], s["azimuths"], base["traffic"], base["azimuths"]) == (2.0, 360, 1.0, 180)
-    assert s["annotations"] > base["annotations"]
-    assert s["lidar_points"] / s["clips"] > 1.5 * base["lidar_points"] / base["clips"]
+    assert s["annotations"] / s["clips"] > 1.5 * base["annotations"] / base["clips"]   # 2.2x when written
+    assert s["lidar_points"] / s["clips"] > 1.5 * base["lidar_points"] / base["clips"]  # 2.1x
     with open(os.path.join(dense, ".complete")) as f:
         assert f.read().split()[-2:] == ["traffic=2", "azimuths=360"]
     with open(os.path.join(out, ".complete")) as f:
@@ -220,18 +211,20 @@ def test_traffic_and_azimuths(built, tmp_path):
     assert first.endswith("; simulated: seed 3, traffic 1×, 180 LiDAR azimuths")
 
 
-def test_sweeps_between_key_frames(built, tmp_path):
-    """--sweeps 2: the same key frames byte for byte, two sweeps in every 0.5 s interval as non-key
-    sample_data on the key frames' chain (the devkit's multi-sweep reader walks it), read back by
-    load_lidar_sweeps and stacked by the BEV when its history step asks for them."""
+def test_same_seed_and_sweeps_between_key_frames(built, tmp_path):
+    """The same seed with one worker (the fixture has two) and --sweeps 2: every file of the key
+    frames byte for byte the same (the same seed gives the same bytes whatever the worker count),
+    two sweeps in every 0.5 s interval as non-key sample_data on the key frames' chain (the devkit's
+    multi-sweep reader walks it), read back by load_lidar_sweeps and stacked by the BEV when its
+    history step asks for them."""
     out, base = built
     sw = str(tmp_path / "sweeps")
-    s = build_pool(sw, clips=CLIPS, seed=3, workers=2, progress=False, sweeps=2)
+    s = build_pool(sw, clips=CLIPS, seed=3, workers=1, progress=False, sweeps=2)
     assert s["sweeps"] == 2 and base["sweeps"] == 0
     a, b = _digests(out), _digests(sw)
     between = {k for k in b if k.startswith("sweeps/")}
-    assert len(between) == CLIPS * 39 * 2 and not any(k.startswith("sweeps/") for k in a)
-    changed = {k for k in a if a[k] != b.get(k)}
+    assert len(between) == CLIPS * 39 * 2 and set(b) - set(a) == between and set(a) <= set(b)
+    changed = {k for k in a if a[k] != b[k]}  # the key frames' LiDAR, boxes, maps, scenes: identical
     assert changed == {f"{VERSION}/sample_data.json", f"{VERSION}/ego_pose.json", ".complete", ".activead-build"}
     with open(os.path.join(sw, ".complete")) as f:
         assert f.read().split()[-1] == "sweeps=2"
