@@ -103,14 +103,11 @@ def test_bench_quick_tables_are_complete_and_finite(root, tmp_path):
              "--version", VERSION, "--out", str(out))
     assert r2.returncode == 0 and "[bench]" not in r2.stdout
     assert pd.read_parquet(out / "results.parquet").equals(df)
-    # two worker processes give the very same results (VAAL left out: its training is more than half
-    # of the preset's task time, and its determinism in a loop is tests/integration/test_loop.py's)
-    parallel = [s for s in quick if s != "vaal"]
+    # two worker processes give the very same results
     r3 = cli("bench", "--preset", "quick", "--planner", "ego-mlp", "--epochs", "20", "--dataroot", root,
-             "--version", VERSION, "--out", str(tmp_path / "bench2"), "--jobs", "2", "--strategies", ",".join(parallel))
+             "--version", VERSION, "--out", str(tmp_path / "bench2"), "--jobs", "2")
     assert r3.returncode == 0, r3.stderr[-3000:]
-    both = pd.read_parquet(tmp_path / "bench2" / "results.parquet")
-    assert "vaal" not in set(both.strategy) and both.equals(df[df.strategy != "vaal"].reset_index(drop=True))
+    assert pd.read_parquet(tmp_path / "bench2" / "results.parquet").equals(df)
     extra = json.loads((tmp_path / "bench2" / "extra.json").read_text())
     assert set(extra["task_s"]) >= {"seed0/loop/activead", "seed0/full", "seed0/gamma/0.8"}
     assert len(extra["calls"]) == 1 and extra["wall_s"] == extra["calls"][0]["wall_s"] > 0

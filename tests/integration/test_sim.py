@@ -226,6 +226,13 @@ def test_same_seed_and_sweeps_between_key_frames(built, tmp_path):
     assert len(between) == CLIPS * 39 * 2 and set(b) - set(a) == between and set(a) <= set(b)
     changed = {k for k in a if a[k] != b[k]}  # the key frames' LiDAR, boxes, maps, scenes: identical
     assert changed == {f"{VERSION}/sample_data.json", f"{VERSION}/ego_pose.json", ".complete", ".activead-build"}
+    # the two tables that gain the sweeps: the key frames' records the same but for the chain's links
+    key = {d["token"]: d for d in _table(sw, "sample_data") if d["is_key_frame"]}
+    links = ("prev", "next")
+    assert {t: {f: v for f, v in d.items() if f not in links} for t, d in key.items()} == \
+        {d["token"]: {f: v for f, v in d.items() if f not in links} for d in _table(out, "sample_data")}
+    poses = {p["token"]: p for p in _table(sw, "ego_pose")}
+    assert all(poses[p["token"]] == p for p in _table(out, "ego_pose"))
     with open(os.path.join(sw, ".complete")) as f:
         assert f.read().split()[-1] == "sweeps=2"
 

@@ -1,5 +1,5 @@
 """VAAL's discriminator scores: the same inputs and seed give the same bytes, whatever the torch
-thread count (the quick benchmark's --jobs 2 check leaves VAAL out for its time)."""
+thread count (a benchmark's worker and its serial run may differ in threads)."""
 
 import numpy as np
 import pytest
