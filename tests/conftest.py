@@ -1,4 +1,5 @@
 import os
+import shutil
 
 import pytest
 
@@ -11,6 +12,16 @@ def dataset(tmp_path_factory):
     root = str(tmp_path_factory.mktemp("nuscenes"))
     truth = build_dataset(root)
     return root, VERSION, truth
+
+
+@pytest.fixture
+def copy(dataset, tmp_path):
+    """(dataroot, version) of a private copy of the known-answer dataset (its tables and CAN bus), to edit."""
+    root, version, _ = dataset
+    dst = tmp_path / "ds"
+    shutil.copytree(os.path.join(root, version), dst / version)
+    shutil.copytree(os.path.join(root, "can_bus"), dst / "can_bus")
+    return str(dst), version
 
 
 @pytest.fixture(autouse=True)

@@ -6,7 +6,10 @@ annotations: those are the Oracle's), plus the CAN bus ``pose`` messages where p
 
 from __future__ import annotations
 
+import hashlib
+import io
 import os
+import stat
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -15,9 +18,11 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from curation.errors import PoolError
+from curation.errors import ActiveADError, PoolError
+from curation.io import atomic_write_bytes
 from curation.pool import rules, splits
 from curation.pool.contract import Pool, PoolSource
+from curation.pool.default import activead_home
 from curation.pool.jsontable import Prefilter, load_json, read_columns, read_small
 from curation.pool.paths import is_plain_token, resolve_inside, safe_name, unsafe_relpaths
 
@@ -235,6 +240,7 @@ def load_nuscenes(dataroot: str, version: str, splits_file: str | None = None,
     yaw_rate = rules.finite_difference_rate(yaw, t_s, clip_start, clip_len, angular=True)
     has_can = np.zeros(len(scenes), dtype=bool)
     can_dir = os.path.join(dataroot, "can_bus")
+    can_cache = can_cache_dir(dataroot)
     for si, name in enumerate(scenes["name"]):
         if not isinstance(name, str) or not safe_name(name):
             raise PoolError(f"scene name {str(name)[:80]!r} is not a plain name (it would name a CAN bus file "
@@ -244,7 +250,7 @@ def load_nuscenes(dataroot: str, version: str, splits_file: str | None = None,
             resolve_inside(dataroot, os.path.relpath(f, dataroot), token=str(scenes["token"].iat[si]),
                            field="CAN bus pose file")
             rows = slice(starts[si], starts[si] + n_frames[si])
-            speed[rows], accel[rows], yaw_rate[rows] = _can_pose_at(f, ts_us[rows])
+            speed[rows], accel[rows], yaw_rate[rows] = _cached_can_pose_at(f, ts_us[rows], can_cache)
             has_can[si] = True
 
     cal_t = np.array([cal_by_token[c]["translation"] for c in cal_tok], dtype=np.float64).reshape(-1, 3)
@@ -319,6 +325,51 @@ def _check_chain(samples: pd.DataFrame, scenes: pd.DataFrame, path: str) -> None
             raise PoolError(f"is '{want[i]}' but the scene's chain {'starts' if field[0] == 'f' else 'ends'} at "
                             f"'{have[i]}'", path=os.path.join(os.path.dirname(path), "scene.json"),
                             token=str(scenes["token"].iloc[present[i]]), field=field)
+
+
+#: bump when _can_pose_at's result for the same file and times changes (every entry is then re-read)
+CAN_CACHE_FORMAT = "activead.can-cache/v1"
+
+
+def can_cache_dir(dataroot: str) -> str:
+    """Where the CAN bus readings of a dataroot are cached: ``$ACTIVEAD_HOME/cache/can-<hash of its path>``."""
+    return str(activead_home() / "cache" / f"can-{hashlib.sha256(os.path.abspath(dataroot).encode()).hexdigest()[:16]}")
+
+
+def _cached_can_pose_at(path: str, ts_us: np.ndarray, cache: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_can_pose_at` read once per file version: the result (3, N) float64 is kept in ``cache``
+    under a name that digests the file's size and mtime (ns) and the key frames' times ``ts_us`` (N,)
+    µs, so an edited file or other frames read the file again. (Parsing the default pool's 1,000 pose
+    files, 185 MB of JSON, is most of its load time.) An entry that does not read as that array is
+    ignored and rewritten; a cache that cannot be written (a read-only home) is skipped."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        st = None
+    if st is None or not stat.S_ISREG(st.st_mode):  # not a file to cache: its reader's own error
+        return _can_pose_at(path, ts_us)
+    h = hashlib.sha256(f"{CAN_CACHE_FORMAT}\0{st.st_size}\0{st.st_mtime_ns}\0".encode())
+    h.update(np.ascontiguousarray(ts_us, dtype=np.int64).tobytes())
+    entry = os.path.join(cache, f"{os.path.basename(path).removesuffix('.json')}-{h.hexdigest()[:40]}.npy")
+    n = len(ts_us)
+    try:
+        e = os.stat(entry)
+        # a FIFO would block the read; a header that claims more than the bytes is not ours (never allocated)
+        if stat.S_ISREG(e.st_mode) and e.st_size <= 3 * n * 8 + 4096:
+            a = np.load(entry, allow_pickle=False)
+            if a.dtype == np.float64 and a.shape == (3, n) and np.isfinite(a).all():
+                return a[0].copy(), a[1].copy(), a[2].copy()
+    except (OSError, ValueError, EOFError, MemoryError):
+        pass
+    out = _can_pose_at(path, ts_us)
+    try:
+        os.makedirs(cache, exist_ok=True)
+        buf = io.BytesIO()
+        np.save(buf, np.stack(out).astype(np.float64), allow_pickle=False)
+        atomic_write_bytes(entry, buf.getvalue())
+    except (OSError, ActiveADError):  # no cache: the next load parses the file again
+        pass
+    return out
 
 
 def _can_pose_at(path: str, ts_us: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -2,7 +2,6 @@
 
 import json
 import os
-import shutil
 
 import pyarrow as pa
 import pyarrow.compute  # noqa: F401
@@ -11,15 +10,6 @@ import pytest
 from curation.errors import PoolError
 from curation.pool import load_pool
 from curation.pool.jsontable import read_columns
-
-
-@pytest.fixture
-def copy(dataset, tmp_path):
-    root, version, _ = dataset
-    dst = tmp_path / "ds"
-    shutil.copytree(os.path.join(root, version), dst / version)
-    shutil.copytree(os.path.join(root, "can_bus"), dst / "can_bus")
-    return str(dst), version
 
 
 def table(root, version, name):
