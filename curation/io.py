@@ -26,9 +26,13 @@ import shutil
 import stat
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from typing import TYPE_CHECKING, BinaryIO
 
 from curation.errors import ActiveADError
+
+if TYPE_CHECKING:
+    import numpy as np
 
 TMP_TAG = ".tmp-"  # every temporary name holds this (loop resumption and tests look for it)
 ORPHAN_MIN_AGE_S = 2.0  # an unlocked temporary file at least this old is a dead writer's
@@ -58,6 +62,103 @@ def input_file(path: str, error: type[ActiveADError], what: str) -> None:
         raise error(f"{path}: is a directory, not a {what}")
     if not stat.S_ISREG(mode):
         raise error(f"{path}: is a FIFO, device or socket, not a {what}")
+
+
+def open_regular(path: str, what: str, refuse: Callable[[str], ActiveADError]) -> BinaryIO:
+    """``path`` opened for reading without blocking and checked, once open, to be a regular file, so
+    that a FIFO or device put there after any earlier check is refused, never waited on (reads of a
+    regular file are unaffected by the flag). Failures are ``refuse(message)``: missing, unreadable,
+    a directory, a FIFO/device/socket (:func:`input_file`'s words)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except FileNotFoundError:
+        raise refuse(f"{what} not found") from None
+    except OSError as e:
+        raise refuse(f"cannot read ({e.strerror})") from None
+    try:
+        mode = os.fstat(fd).st_mode
+        if stat.S_ISDIR(mode):
+            raise refuse(f"is a directory, not a {what}")
+        if not stat.S_ISREG(mode):
+            raise refuse(f"is a FIFO, device or socket, not a {what}")
+        return os.fdopen(fd, "rb")
+    except OSError as e:
+        os.close(fd)
+        raise refuse(f"cannot read ({e.strerror})") from None
+    except ActiveADError:
+        os.close(fd)
+        raise
+
+
+def npy_header(f: BinaryIO) -> tuple[tuple[int, ...], bool, np.dtype]:
+    """(shape, fortran_order, dtype) of the ``.npy`` stream ``f``, read from its header only (versions
+    1.0 to 3.0); ``f`` is left at the first data byte. numpy's own errors (ValueError) on a bad header."""
+    from numpy.lib import format as npformat
+
+    version = npformat.read_magic(f)
+    if version == (1, 0):
+        return npformat.read_array_header_1_0(f)
+    if version in ((2, 0), (3, 0)):
+        return npformat.read_array_header_2_0(f)
+    raise ValueError(f"unsupported .npy version {version}")
+
+
+def read_npy(path: str, error: type[ActiveADError], what: str, dtype=None,
+             shape: tuple[int | None, ...] | None = None, max_bytes: int = 1 << 36) -> np.ndarray:
+    """One ``.npy`` array read without trusting the file: opened by :func:`open_regular`, its header
+    read before anything is allocated, a plain numeric dtype (no objects, so no pickle), at most 64
+    axes of non-negative length, the header's shape × itemsize equal to the bytes that follow it and
+    at most ``max_bytes``, and, where given, ``dtype`` (compared in native byte order) and ``shape``
+    (``None``: any length on that axis). Anything else is one ``error`` naming ``path`` and ``what``
+    it should hold. Returns a writable, native-endian, C-ordered array."""
+    import numpy as np  # here, not at the top: most writers of this module never read an array
+
+    def refuse(msg: str) -> ActiveADError:
+        return error(f"{path}: " + " ".join(msg.split()))  # one line, whatever numpy's message holds
+
+    f = open_regular(path, what, refuse)
+    with f:
+        try:
+            size = os.fstat(f.fileno()).st_size
+        except OSError as e:
+            raise refuse(f"cannot read the {what} ({e.strerror})") from None
+        try:
+            shp, fortran, dt = npy_header(f)
+        except Exception as e:  # numpy's header parser: ValueError, or worse on a crafted header
+            raise refuse(f"not a readable .npy {what} ({type(e).__name__}: {str(e)[:160]})") from None
+        if dt.hasobject or dt.kind not in "biuf":
+            raise refuse(f"the {what} has dtype {dt}, not a plain numeric dtype")
+        if dtype is not None and dt.newbyteorder("=") != np.dtype(dtype).newbyteorder("="):
+            raise refuse(f"the {what} has dtype {dt}, expected {np.dtype(dtype)}")
+        if len(shp) > 64 or any(not 0 <= d < 2**63 for d in shp):
+            raise refuse(f"the {what} claims shape {tuple(shp)[:8]}{'...' if len(shp) > 8 else ''}, "
+                         f"not an array's (at most 64 axes, each of length 0 to 2^63 - 1)")
+        if shape is not None and (len(shp) != len(shape)
+                                  or any(w is not None and d != w for d, w in zip(shp, shape, strict=True))):
+            want = "(" + ", ".join("*" if w is None else str(w) for w in shape) + ")"
+            raise refuse(f"the {what} has shape {tuple(shp)}, expected {want}")
+        n = 1
+        for d in shp:
+            n *= d
+        nbytes, held = n * dt.itemsize, size - f.tell()
+        if nbytes > max_bytes:
+            raise refuse(f"the {what} claims shape {tuple(shp)} of {dt} ({nbytes} bytes), over {max_bytes}")
+        if nbytes != held:
+            raise refuse(f"the {what} claims shape {tuple(shp)} of {dt} ({nbytes} bytes) but holds {held}")
+        try:
+            buf = bytearray(nbytes)
+            got = f.readinto(buf)
+        except (OSError, MemoryError) as e:
+            raise refuse(f"cannot read the {what} ({getattr(e, 'strerror', None) or type(e).__name__})") from None
+        if got != nbytes:  # the file shrank since its size was read
+            raise refuse(f"the {what} ended early")
+    try:
+        arr = np.frombuffer(buf, dtype=dt).reshape(shp, order="F" if fortran else "C")
+        if not dt.isnative:
+            arr = arr.astype(dt.newbyteorder("="))
+        return np.ascontiguousarray(arr)
+    except (ValueError, MemoryError) as e:
+        raise refuse(f"the {what} cannot be read as shape {tuple(shp)} of {dt} ({type(e).__name__})") from None
 
 
 def _check_target(path: str) -> str:

@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass, field
 
 import curation
 from curation.errors import ManifestError
-from curation.io import atomic_write_many
+from curation.io import atomic_write_many, read_npy
 from curation.pool.contract import PoolSource
 from curation.pool.rules import DEFAULT_TAU_C
 
@@ -371,6 +371,11 @@ def _file(rec: dict, base_dir: str | None) -> str:
     return p if os.path.isabs(p) or base_dir is None else os.path.join(base_dir, p)
 
 
+def _embeddings(rec: dict, base_dir: str | None):
+    """A manifest's recorded (n_clips, D) embeddings, read without trusting the file (curation.io.read_npy)."""
+    return read_npy(_file(rec, base_dir), ManifestError, "clip embeddings file ((n_clips, D) .npy)", shape=(None, None))
+
+
 def _check_params(params: dict, strategy: str, path: str) -> None:
     """The recorded parameters read as the recorded strategy's own (types, bounds, choices), and
     ``n`` and ``tau_c`` as numbers, so that a bad value is one ManifestError naming the file here,
@@ -406,8 +411,6 @@ def _open_pool(manifest: Manifest, pool=None):
 def rerun(manifest: Manifest, pool=None, base_dir: str | None = None):
     """Re-run the recorded strategy (through the registry, aliases included), step, parameters, seed
     and inputs (outputs, embeddings, review); returns (pool, the new Selection)."""
-    import numpy as np
-
     from curation import strategies
     from curation.errors import MissingInputError, SelectionError
     from curation.outputs import load_outputs
@@ -426,7 +429,7 @@ def rerun(manifest: Manifest, pool=None, base_dir: str | None = None):
     if manifest.outputs is not None:
         inputs.outputs = load_outputs(_file(manifest.outputs, base_dir))
     if manifest.embeddings is not None:
-        emb = np.load(_file(manifest.embeddings, base_dir), allow_pickle=False)
+        emb = _embeddings(manifest.embeddings, base_dir)
         inputs.embeddings = lambda _pool: emb
     if {"outputs", "embedding"} & set(strat.needs) and inputs.outputs is None:
         raise ManifestError(f"strategy {strat.name} needs field 'outputs', which is null")
@@ -573,8 +576,6 @@ def _verify_loop(manifest: Manifest, pool, base_dir: str | None) -> tuple[bool, 
     """A whole loop's manifest (``curate``): every round manifest in ``parts`` verifies on its own,
     the recorded strategy's init step re-run with the loop's seed rule gives the initial set, and the
     selection is the initial set followed by each round's picks, clip for clip."""
-    import numpy as np
-
     from curation import strategies
     from curation.loop import fit_seed
 
@@ -594,7 +595,7 @@ def _verify_loop(manifest: Manifest, pool, base_dir: str | None) -> tuple[bool, 
     first_file, first = rounds[0]
     inputs = strategies.Inputs()
     if first.embeddings is not None:
-        emb = np.load(_file(first.embeddings, os.path.dirname(first_file)), allow_pickle=False)
+        emb = _embeddings(first.embeddings, os.path.dirname(first_file))
         inputs.embeddings = lambda _pool: emb
     cfg = manifest.params
     params = strat.make_params(**cfg)

@@ -12,10 +12,9 @@ import zipfile
 from dataclasses import dataclass, fields
 
 import numpy as np
-from numpy.lib import format as npformat
 
 from curation.errors import OutputsError
-from curation.io import atomic_file, input_file
+from curation.io import atomic_file, input_file, npy_header
 
 SCHEMA = "activead.outputs/v1"
 OPTIONAL = ("embedding", "agent_velocity")  # keys a file may leave out
@@ -210,13 +209,7 @@ def _check_members(path: str, zf: zipfile.ZipFile, cap: int) -> None:
                                f"(more than {MAX_EXPANSION}x: refused as a compression bomb)")
         try:
             with zf.open(info) as f:
-                version = npformat.read_magic(f)
-                if version == (1, 0):
-                    shape, _fortran, dtype = npformat.read_array_header_1_0(f)
-                elif version in ((2, 0), (3, 0)):
-                    shape, _fortran, dtype = npformat.read_array_header_2_0(f)
-                else:
-                    raise ValueError(f"unsupported .npy version {version}")
+                shape, _fortran, dtype = npy_header(f)
                 offset = f.tell()
         except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
             raise OutputsError(f"{path}: key '{key}' is not a readable .npy member ({e})") from None

@@ -25,8 +25,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from tqdm.auto import tqdm
 
-from curation.errors import PoolError
-from curation.io import atomic_write_bytes
+from curation.errors import ActiveADError, PoolError
+from curation.io import atomic_write_bytes, read_npy
 from curation.pool import Pool
 from curation.pool.default import activead_home
 from curation.pool.lidar import SWEEP_RECORD_BYTES, read_sweep
@@ -264,11 +264,9 @@ def load_bev(pool: Pool, clip_ids, cfg: BEVConfig, progress: bool = True) -> np.
         nf = int(pool.clips.at[c, "n_frames"])
         arr = None
         if c not in stale:
-            try:
-                arr = np.load(f, allow_pickle=False)
-            except (OSError, ValueError, MemoryError):
-                arr = None
-            if arr is not None and (arr.shape != (nf, cfg.size, cfg.size) or arr.dtype != np.uint8):
+            try:  # header first, exact size, no pickle: a damaged or planted entry is rebuilt
+                arr = read_npy(f, ActiveADError, "BEV cache entry", dtype=np.uint8, shape=(nf, cfg.size, cfg.size))
+            except ActiveADError:
                 arr = None
         if arr is None:
             arr = clip_bev(pool, c, cfg, sws[c])

@@ -1,5 +1,6 @@
 import os
 import shutil
+import signal
 
 import pytest
 
@@ -25,10 +26,12 @@ def copy(dataset, tmp_path):
 
 
 @pytest.fixture(autouse=True)
-def _isolated_home(tmp_path, monkeypatch):
-    """Never touch the user's cache: the default pool lives under a per-test ACTIVEAD_HOME."""
+def _isolated_home(tmp_path_factory, monkeypatch):
+    """Never touch the user's cache: the default pool lives under a per-test ACTIVEAD_HOME, beside the
+    test's tmp_path, not in it (a command's caches, such as the CAN bus readings any load of a pool
+    writes, are not among the files a test expects in its folder)."""
     if not os.environ.get("ACTIVEAD_TEST_KEEP_HOME"):
-        monkeypatch.setenv("ACTIVEAD_HOME", str(tmp_path / "activead-home"))
+        monkeypatch.setenv("ACTIVEAD_HOME", str(tmp_path_factory.mktemp("home") / "activead-home"))  # not made yet
 
 
 @pytest.fixture(scope="module")
@@ -37,3 +40,16 @@ def pool(dataset):
     from curation.pool import load_nuscenes
     root, version, _ = dataset
     return load_nuscenes(root, version)
+
+
+@pytest.fixture
+def no_hang():
+    """Fail the test if it blocks for 60 s, e.g. on a FIFO, instead of hanging the suite (pytest's
+    Failed is no Exception, so no ``except OSError`` in the code under test swallows it)."""
+    def expired(signum, frame):
+        pytest.fail("blocked for 60 s")
+    old = signal.signal(signal.SIGALRM, expired)
+    signal.alarm(60)
+    yield
+    signal.alarm(0)
+    signal.signal(signal.SIGALRM, old)

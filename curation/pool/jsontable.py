@@ -35,14 +35,17 @@ def _no_constant(name: str):
     raise ValueError(f"non-standard JSON constant {name}")
 
 
-def load_json(path: str, what: str = "file"):
+def load_json(path: str, what: str = "file", data: bytes | None = None):
     """A whole JSON document (standard JSON: ``NaN``/``Infinity`` refused); every failure (missing,
-    a directory, malformed, nested too deep, not UTF-8, unreadable) is one PoolError naming the file."""
-    if not os.path.exists(path):
+    a directory, malformed, nested too deep, not UTF-8, unreadable) is one PoolError naming the file.
+    ``data``: the file's bytes, where the caller has read them already (then ``path`` only names it)."""
+    if data is None and not os.path.exists(path):
         raise PoolError(f"{what} not found", path=path)
-    if os.path.isdir(path):
+    if data is None and os.path.isdir(path):
         raise PoolError(f"is a directory, not a JSON {what}", path=path)
     try:
+        if data is not None:
+            return json.loads(data, parse_constant=_no_constant)
         with open(path, "rb") as f:
             return json.load(f, parse_constant=_no_constant)
     except json.JSONDecodeError as e:

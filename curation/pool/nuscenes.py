@@ -9,7 +9,6 @@ from __future__ import annotations
 import hashlib
 import io
 import os
-import stat
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -19,7 +18,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from curation.errors import ActiveADError, PoolError
-from curation.io import atomic_write_bytes
+from curation.io import atomic_write_bytes, open_regular, read_npy
 from curation.pool import rules, splits
 from curation.pool.contract import Pool, PoolSource
 from curation.pool.default import activead_home
@@ -327,8 +326,8 @@ def _check_chain(samples: pd.DataFrame, scenes: pd.DataFrame, path: str) -> None
                             token=str(scenes["token"].iloc[present[i]]), field=field)
 
 
-#: bump when _can_pose_at's result for the same file and times changes (every entry is then re-read)
-CAN_CACHE_FORMAT = "activead.can-cache/v1"
+#: bump when _can_pose_at's result for the same bytes and times changes (every entry is then re-read)
+CAN_CACHE_FORMAT = "activead.can-cache/v2"
 
 
 def can_cache_dir(dataroot: str) -> str:
@@ -336,32 +335,38 @@ def can_cache_dir(dataroot: str) -> str:
     return str(activead_home() / "cache" / f"can-{hashlib.sha256(os.path.abspath(dataroot).encode()).hexdigest()[:16]}")
 
 
+def _read_can_file(path: str) -> bytes:
+    """A CAN bus pose file's bytes (:func:`curation.io.open_regular`: a FIFO or device there is
+    refused, never waited on); a PoolError naming the file otherwise."""
+    with open_regular(path, "JSON CAN bus pose file", lambda msg: PoolError(msg, path=path)) as f:
+        try:
+            return f.read()
+        except OSError as e:
+            raise PoolError(f"cannot read ({e.strerror})", path=path) from None
+
+
 def _cached_can_pose_at(path: str, ts_us: np.ndarray, cache: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`_can_pose_at` read once per file version: the result (3, N) float64 is kept in ``cache``
-    under a name that digests the file's size and mtime (ns) and the key frames' times ``ts_us`` (N,)
-    µs, so an edited file or other frames read the file again. (Parsing the default pool's 1,000 pose
-    files, 185 MB of JSON, is most of its load time.) An entry that does not read as that array is
-    ignored and rewritten; a cache that cannot be written (a read-only home) is skipped."""
-    try:
-        st = os.stat(path)
-    except OSError:
-        st = None
-    if st is None or not stat.S_ISREG(st.st_mode):  # not a file to cache: its reader's own error
-        return _can_pose_at(path, ts_us)
-    h = hashlib.sha256(f"{CAN_CACHE_FORMAT}\0{st.st_size}\0{st.st_mtime_ns}\0".encode())
+    """:func:`_can_pose_at`, parsed once per file content: the result (3, N) float64 is kept in
+    ``cache`` under a name that digests the cache format, :data:`MAX_CAN_VALUE`, the file's bytes
+    (BLAKE2b; read once, so the digest and the parse see the same bytes) and the key frames' times
+    ``ts_us`` (N,) µs: an edited file, or other key frames, are parsed again, whatever its mtime. An
+    entry is read through :func:`curation.io.read_npy` (header first, exact size, no pickle) and must
+    be finite and within MAX_CAN_VALUE; anything else is parsed again and rewritten, and a cache that
+    cannot be written is skipped. (Parsing the default pool's 1,000 pose files, 191 MB of JSON, was
+    most of its load time.)"""
+    data = _read_can_file(path)
+    h = hashlib.blake2b(f"{CAN_CACHE_FORMAT}\0{MAX_CAN_VALUE!r}\0".encode(), digest_size=20)
+    h.update(hashlib.blake2b(data, digest_size=32).digest())
     h.update(np.ascontiguousarray(ts_us, dtype=np.int64).tobytes())
-    entry = os.path.join(cache, f"{os.path.basename(path).removesuffix('.json')}-{h.hexdigest()[:40]}.npy")
+    entry = os.path.join(cache, f"{os.path.basename(path).removesuffix('.json')}-{h.hexdigest()}.npy")
     n = len(ts_us)
     try:
-        e = os.stat(entry)
-        # a FIFO would block the read; a header that claims more than the bytes is not ours (never allocated)
-        if stat.S_ISREG(e.st_mode) and e.st_size <= 3 * n * 8 + 4096:
-            a = np.load(entry, allow_pickle=False)
-            if a.dtype == np.float64 and a.shape == (3, n) and np.isfinite(a).all():
-                return a[0].copy(), a[1].copy(), a[2].copy()
-    except (OSError, ValueError, EOFError, MemoryError):
+        a = read_npy(entry, ActiveADError, "CAN cache entry", dtype=np.float64, shape=(3, n))
+        if np.isfinite(a).all() and (np.abs(a) <= MAX_CAN_VALUE).all():
+            return a[0].copy(), a[1].copy(), a[2].copy()
+    except ActiveADError:  # missing, damaged or not ours: parsed again below
         pass
-    out = _can_pose_at(path, ts_us)
+    out = _can_pose_at(path, ts_us, data)
     try:
         os.makedirs(cache, exist_ok=True)
         buf = io.BytesIO()
@@ -372,9 +377,11 @@ def _cached_can_pose_at(path: str, ts_us: np.ndarray, cache: str) -> tuple[np.nd
     return out
 
 
-def _can_pose_at(path: str, ts_us: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """CAN ``pose`` at the nearest utime: (speed vel[0] m/s, accel[0] m/s², rotation_rate[2] rad/s)."""
-    msgs = load_json(path, "CAN bus pose file")
+def _can_pose_at(path: str, ts_us: np.ndarray, data: bytes | None = None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """CAN ``pose`` at the nearest utime: (speed vel[0] m/s, accel[0] m/s², rotation_rate[2] rad/s).
+    ``data``: the file's bytes, where they have been read already."""
+    msgs = load_json(path, "CAN bus pose file", data)
     if not isinstance(msgs, list) or not msgs:
         raise PoolError("expected a non-empty JSON array of pose messages", path=path)
     try:

@@ -4,8 +4,8 @@ previous output file intact.
 
 Each case corrupts a copy of a fixture pool from tests/builder.py (or writes a hostile pickle or
 outputs file) and runs ``activead`` in a child process, so that a crash (exit 139) fails too. The
-cases run concurrently in one module fixture; ``$ACTIVEAD_HOME/cache`` (the BEV cache of valid
-clips) is the one place a failing command may still write.
+cases run concurrently in one module fixture; ``$ACTIVEAD_HOME/cache`` (the BEV and CAN bus
+caches of valid clips) is the one place a failing command may still write.
 """
 
 from __future__ import annotations

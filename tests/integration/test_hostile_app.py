@@ -2,7 +2,8 @@
 
 Each case runs the real `activead` command in a subprocess and must end with a non-zero exit, exactly
 one line on stderr and no traceback, nothing written anywhere (the test folder, $ACTIVEAD_HOME and the
-pool are compared file by file), no ``.tmp-*`` left and the previous output intact.
+pool are compared file by file), no ``.tmp-*`` left and the previous output intact. The CAN bus cache
+of the valid pool is filled before (a first load of the pool writes it, whatever the command does next).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import time
 
 import pytest
 
+from curation.pool import load_pool
 from curation.runlock import run_folder_lock
 from tests.builder import VERSION, build_dataset
 
@@ -105,9 +107,13 @@ CASES = [
 
 
 @pytest.mark.parametrize("name,args,config,output,message", CASES, ids=[c[0] for c in CASES])
-def test_hostile_input_is_one_line_and_writes_nothing(pool_root, tmp_path, name, args, config, output, message):
+def test_hostile_input_is_one_line_and_writes_nothing(pool_root, tmp_path, monkeypatch, name, args, config,
+                                                     output, message):
     home = tmp_path / "home"
     home.mkdir()
+    with monkeypatch.context() as m:  # the CAN bus cache, as any earlier command on this pool leaves it
+        m.setenv("ACTIVEAD_HOME", str(home))
+        load_pool(pool_root, VERSION, progress=False)
     work = tmp_path / "work"
     work.mkdir()
     ck = checkpoint(work / "ck.pt", config) if config is not None else ""

@@ -67,3 +67,48 @@ def test_sweep_outside_the_dataroot_is_refused(own_pool, tmp_path):
     os.symlink(outside, path)
     with pytest.raises(PoolError, match="resolves outside the dataroot"):
         load_bev(own_pool, [clip], BEVConfig(), progress=False)
+
+
+def test_a_planted_cache_entry_is_rebuilt_not_served(own_pool):
+    """Whatever sits at a clip's cache entry (a shape whose size overflows, an array of another
+    shape or dtype, garbage), load_bev rebuilds the raster: the same bytes as a fresh build."""
+    import io
+
+    from numpy.lib import format as npformat
+
+    from model.bev import cache_dir
+
+    cfg = BEVConfig()
+    clip = clip_of(own_pool, "scene-0005")
+    ref = load_bev(own_pool, [clip], cfg, progress=False)
+    entries = [f for f in os.listdir(cache_dir(own_pool, cfg)) if f.endswith(".npy")]
+    assert len(entries) == 1
+    f = os.path.join(cache_dir(own_pool, cfg), entries[0])
+    head = io.BytesIO()
+    npformat.write_array_header_1_0(head, {"descr": "|u1", "fortran_order": False, "shape": (3, 2**70)})
+    for planted in (head.getvalue() + b"\0" * 64, b"garbage"):
+        open(f, "wb").write(planted)
+        assert np.array_equal(load_bev(own_pool, [clip], cfg, progress=False), ref)
+    for arr in (ref[:, :-1].copy(), ref.astype(np.float32)):
+        np.save(f, arr)
+        assert np.array_equal(load_bev(own_pool, [clip], cfg, progress=False), ref)
+    np.save(f, np.zeros_like(ref))
+    open(f, "ab").write(b"\0")  # the right header, one byte more than it claims: not what load_bev wrote
+    assert np.array_equal(load_bev(own_pool, [clip], cfg, progress=False), ref)
+    assert np.array_equal(np.load(f), ref)  # rewritten
+
+
+def test_a_fifo_at_a_cache_entry_is_refused_without_waiting(own_pool, no_hang):
+    """np.load would block on a FIFO at the entry forever; the read refuses it and the write then
+    names it in one line (the rename would replace it)."""
+    from curation.io import WriteError
+    from model.bev import cache_dir
+
+    cfg = BEVConfig()
+    clip = clip_of(own_pool, "scene-0005")
+    load_bev(own_pool, [clip], cfg, progress=False)
+    f = os.path.join(cache_dir(own_pool, cfg), next(x for x in os.listdir(cache_dir(own_pool, cfg)) if x.endswith(".npy")))
+    os.remove(f)
+    os.mkfifo(f)
+    with pytest.raises(WriteError, match=r"exists and is not a regular file"):
+        load_bev(own_pool, [clip], cfg, progress=False)

@@ -219,3 +219,30 @@ def test_a_folder_or_a_missing_file_given_as_a_manifest_is_named_for_what_it_is(
         read_manifest(str(tmp_path))          # `--labeled /tmp` used to say "manifest file not found"
     with pytest.raises(ManifestError, match=r": manifest file not found$"):
         read_manifest(str(tmp_path / "none.json"))
+
+
+def test_planted_embeddings_are_one_line_not_an_allocation(pool, tmp_path):
+    """A manifest's embeddings file is read through curation.io.read_npy: a header that claims 4 GB
+    in a few bytes, or an object array (a pickle), is a verdict naming the file, never an allocation,
+    an unpickling or a MemoryError."""
+    import io as _io
+
+    from numpy.lib import format as npformat
+
+    from curation.select import Selection
+
+    for descr, shape in (("<f4", (10**9, 1)), ("|O", (len(pool.clip_ids), 4))):
+        buf = _io.BytesIO()
+        npformat.write_array_header_1_0(buf, {"descr": descr, "fortran_order": False, "shape": shape})
+        emb = tmp_path / "embeddings.npy"
+        emb.write_bytes(buf.getvalue() + b"\0" * 64)
+        sel = Selection(ids=pool.clip_ids[:2], strategy="activeft", params={"n": 2})
+        m = manifest_from_selection(pool, sel, embeddings_path=str(emb), base_dir=str(tmp_path))
+        path = str(tmp_path / "a.json")
+        write_manifest(path, m)
+        try:
+            ok, msg = verify_manifest(read_manifest(path), pool, path=path)
+        except ManifestError as e:
+            ok, msg = False, str(e)
+        assert not ok and "embeddings.npy: the clip embeddings file" in msg and "\n" not in msg, msg
+        assert ("claims shape (1000000000, 1)" if descr == "<f4" else "dtype object") in msg, msg
