@@ -48,6 +48,15 @@ def _umask() -> int:
     return mask
 
 
+def _not_regular(mode: int, what: str) -> str | None:
+    """Why a file of ``mode`` is not one to read as ``what`` (a directory; a FIFO, device or socket), else None."""
+    if stat.S_ISDIR(mode):
+        return f"is a directory, not a {what}"
+    if not stat.S_ISREG(mode):
+        return f"is a FIFO, device or socket, not a {what}"
+    return None
+
+
 def input_file(path: str, error: type[ActiveADError], what: str) -> None:
     """Refuse, before anything opens it, a path to read that is missing, a directory, or not a regular
     file (a FIFO would block the reader forever, a device never end): one ``error`` naming the path
@@ -58,10 +67,8 @@ def input_file(path: str, error: type[ActiveADError], what: str) -> None:
         raise error(f"{path}: {what} not found") from None
     except OSError as e:
         raise error(f"{path}: cannot read ({e.strerror})") from None
-    if stat.S_ISDIR(mode):
-        raise error(f"{path}: is a directory, not a {what}")
-    if not stat.S_ISREG(mode):
-        raise error(f"{path}: is a FIFO, device or socket, not a {what}")
+    if why := _not_regular(mode, what):
+        raise error(f"{path}: {why}")
 
 
 def open_regular(path: str, what: str, refuse: Callable[[str], ActiveADError]) -> BinaryIO:
@@ -76,11 +83,8 @@ def open_regular(path: str, what: str, refuse: Callable[[str], ActiveADError]) -
     except OSError as e:
         raise refuse(f"cannot read ({e.strerror})") from None
     try:
-        mode = os.fstat(fd).st_mode
-        if stat.S_ISDIR(mode):
-            raise refuse(f"is a directory, not a {what}")
-        if not stat.S_ISREG(mode):
-            raise refuse(f"is a FIFO, device or socket, not a {what}")
+        if why := _not_regular(os.fstat(fd).st_mode, what):
+            raise refuse(why)
         return os.fdopen(fd, "rb")
     except OSError as e:
         os.close(fd)

@@ -274,3 +274,14 @@ def random_outputs(pool, seed: int = 0, embedding: bool = True):
                           agent_score=rng.random(A), agent_class=rng.integers(0, 3, A),
                           agent_traj=rng.normal(0, 8, (A, 4, 6, 2)), agent_mode_prob=p / p.sum(1, keepdims=True),
                           embedding=rng.normal(size=(F, 6)) if embedding else None)
+
+
+def npy_header(shape, descr="<f8", fortran_order: bool = False) -> bytes:
+    """A version 1.0 ``.npy`` header that claims ``shape`` of ``descr`` (no data: a test adds what it plants)."""
+    import io
+
+    from numpy.lib import format as npformat
+
+    buf = io.BytesIO()
+    npformat.write_array_header_1_0(buf, {"descr": descr, "fortran_order": fortran_order, "shape": shape})
+    return buf.getvalue()

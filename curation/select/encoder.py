@@ -49,8 +49,8 @@ def label_free_embeddings(pool, sensor_inputs, seed: int = 0, cache_dir: str | N
     """(n_clips, D) float32 clip embeddings in pool order, cached by pool fingerprint and seed."""
     key = hashlib.sha256(f"{pool.fingerprint}:{seed}:{epochs}".encode()).hexdigest()[:16]
     path = os.path.join(cache_dir, f"ae-{key}.npy") if cache_dir else None
-    if path and os.path.lexists(path):
-        try:  # header first, exact size, no pickle; a damaged entry is trained again and rewritten
+    if path:
+        try:  # header first, exact size, no pickle; a missing or damaged entry is trained (again) and written
             emb = read_npy(path, ActiveADError, "embedding cache entry", dtype=np.float32, shape=(len(pool.clips), None))
             if np.isfinite(emb).all():
                 return emb

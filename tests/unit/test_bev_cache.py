@@ -9,7 +9,7 @@ import pytest
 from curation.errors import PoolError
 from curation.pool import load_nuscenes
 from model.bev import BEVConfig, load_bev
-from tests.builder import VERSION, build_dataset, clip_of
+from tests.builder import VERSION, build_dataset, clip_of, npy_header
 
 
 @pytest.fixture
@@ -72,10 +72,6 @@ def test_sweep_outside_the_dataroot_is_refused(own_pool, tmp_path):
 def test_a_planted_cache_entry_is_rebuilt_not_served(own_pool):
     """Whatever sits at a clip's cache entry (a shape whose size overflows, an array of another
     shape or dtype, garbage), load_bev rebuilds the raster: the same bytes as a fresh build."""
-    import io
-
-    from numpy.lib import format as npformat
-
     from model.bev import cache_dir
 
     cfg = BEVConfig()
@@ -84,9 +80,7 @@ def test_a_planted_cache_entry_is_rebuilt_not_served(own_pool):
     entries = [f for f in os.listdir(cache_dir(own_pool, cfg)) if f.endswith(".npy")]
     assert len(entries) == 1
     f = os.path.join(cache_dir(own_pool, cfg), entries[0])
-    head = io.BytesIO()
-    npformat.write_array_header_1_0(head, {"descr": "|u1", "fortran_order": False, "shape": (3, 2**70)})
-    for planted in (head.getvalue() + b"\0" * 64, b"garbage"):
+    for planted in (npy_header((3, 2**70), "|u1") + b"\0" * 64, b"garbage"):
         open(f, "wb").write(planted)
         assert np.array_equal(load_bev(own_pool, [clip], cfg, progress=False), ref)
     for arr in (ref[:, :-1].copy(), ref.astype(np.float32)):

@@ -2,19 +2,18 @@
 cache and gives the same frames; an edited pose file, a damaged entry or an unwritable cache never
 give a stale or wrong frame."""
 
-import io
 import json
 import os
 import shutil
 
 import numpy as np
 import pytest
-from numpy.lib import format as npformat
 
 import curation.pool.nuscenes as nu
 from curation.errors import PoolError
 from curation.pool import load_pool
 from curation.pool.nuscenes import can_cache_dir
+from tests.builder import npy_header
 
 KINEMATICS = ["speed", "accel", "yaw_rate"]
 
@@ -80,12 +79,6 @@ def test_other_key_frames_get_their_own_entry(copy, tmp_path):
     assert len(os.listdir(cache)) == 2
 
 
-def _header(shape, descr="<f8"):
-    buf = io.BytesIO()
-    npformat.write_array_header_1_0(buf, {"descr": descr, "fortran_order": False, "shape": shape})
-    return buf.getvalue()
-
-
 def test_damaged_or_planted_entries_are_never_served(copy):
     """Whatever sits at an entry's name, the frames are the parsed ones and the entry is rewritten:
     empty, not .npy, a shape whose element count overflows, a header claiming 2.4 GB in a few bytes,
@@ -96,8 +89,8 @@ def test_damaged_or_planted_entries_are_never_served(copy):
     d = can_cache_dir(root)
     names = _entries(root)
     n = len(np.load(os.path.join(d, names[0])).T)
-    planted = [b"", b"not an npy file", _header((3, 2**70)), _header((3, 10**8)) + b"\0" * 64,
-               _header((3, n), "|O") + b"\0" * 64]
+    planted = [b"", b"not an npy file", npy_header((3, 2**70)), npy_header((3, 10**8)) + b"\0" * 64,
+               npy_header((3, n), "|O") + b"\0" * 64]
     arrays = [np.zeros((2, 3)), np.full((3, n), np.nan), np.full((3, n), 1e308), np.full((3, n), 2e3)]
     for i in range(0, len(planted) + len(arrays), len(names)):  # as many at a time as there are entries
         for name, junk in zip(names, (planted + arrays)[i:i + len(names)], strict=False):

@@ -225,17 +225,12 @@ def test_planted_embeddings_are_one_line_not_an_allocation(pool, tmp_path):
     """A manifest's embeddings file is read through curation.io.read_npy: a header that claims 4 GB
     in a few bytes, or an object array (a pickle), is a verdict naming the file, never an allocation,
     an unpickling or a MemoryError."""
-    import io as _io
-
-    from numpy.lib import format as npformat
-
     from curation.select import Selection
+    from tests.builder import npy_header
 
     for descr, shape in (("<f4", (10**9, 1)), ("|O", (len(pool.clip_ids), 4))):
-        buf = _io.BytesIO()
-        npformat.write_array_header_1_0(buf, {"descr": descr, "fortran_order": False, "shape": shape})
         emb = tmp_path / "embeddings.npy"
-        emb.write_bytes(buf.getvalue() + b"\0" * 64)
+        emb.write_bytes(npy_header(shape, descr) + b"\0" * 64)
         sel = Selection(ids=pool.clip_ids[:2], strategy="activeft", params={"n": 2})
         m = manifest_from_selection(pool, sel, embeddings_path=str(emb), base_dir=str(tmp_path))
         path = str(tmp_path / "a.json")

@@ -2,7 +2,6 @@
 manifest's embeddings): what np.save writes reads back the same; a planted or damaged file is one
 error naming it, before anything is allocated, without unpickling and without blocking."""
 
-import io
 import os
 import pickle
 
@@ -11,10 +10,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
-from numpy.lib import format as npformat
 
 from curation.errors import ActiveADError, ManifestError
 from curation.io import read_npy
+from tests.builder import npy_header
 
 DTYPES = st.sampled_from(["<f8", ">f8", "<f4", "<i8", ">i4", "|u1", "|b1", "<u2"])
 
@@ -35,12 +34,6 @@ def test_what_np_save_writes_reads_back_the_same(tmp_path_factory, dtype, shape,
     assert got.flags.c_contiguous and got.flags.writeable and got.dtype.isnative
 
 
-def _header(shape, descr="<f8"):
-    buf = io.BytesIO()
-    npformat.write_array_header_1_0(buf, {"descr": descr, "fortran_order": False, "shape": shape})
-    return buf.getvalue()
-
-
 def _raw(header: str, version: int = 1) -> bytes:
     """A .npy header of any text, padded as numpy pads it (no check of what it says)."""
     h = header.encode("latin1")
@@ -58,13 +51,13 @@ class Boom:
 @pytest.mark.parametrize("content, match", [
     (b"", r"not a readable \.npy"),
     (b"\x93NUMPY\x09\x00", r"not a readable \.npy"),
-    (_header((3, 2**70)), r"claims shape \(3, 1180591620717411303424\)"),
-    (_header((3, 10**8)) + b"\0" * 24, r"claims shape \(3, 100000000\) of float64 \(2400000000 bytes\) but holds 24"),
-    (_header((3, 4)) + b"\0" * 95, r"\(96 bytes\) but holds 95"),
-    (_header((3, 4)) + b"\0" * 97, r"\(96 bytes\) but holds 97"),
-    (_header((2,), "|O") + pickle.dumps([Boom(), 1]), r"dtype object, not a plain numeric dtype"),
-    (_header((2,), "<c16") + b"\0" * 32, r"dtype complex128, not a plain numeric dtype"),
-    (_header((2,), [("x", "<f8")]) + b"\0" * 16, r"not a plain numeric dtype"),
+    (npy_header((3, 2**70)), r"claims shape \(3, 1180591620717411303424\)"),
+    (npy_header((3, 10**8)) + b"\0" * 24, r"claims shape \(3, 100000000\) of float64 \(2400000000 bytes\) but holds 24"),
+    (npy_header((3, 4)) + b"\0" * 95, r"\(96 bytes\) but holds 95"),
+    (npy_header((3, 4)) + b"\0" * 97, r"\(96 bytes\) but holds 97"),
+    (npy_header((2,), "|O") + pickle.dumps([Boom(), 1]), r"dtype object, not a plain numeric dtype"),
+    (npy_header((2,), "<c16") + b"\0" * 32, r"dtype complex128, not a plain numeric dtype"),
+    (npy_header((2,), [("x", "<f8")]) + b"\0" * 16, r"not a plain numeric dtype"),
     (_raw("{'descr': '<f8', 'fortran_order': False, 'shape': (-2, -4), }") + b"\0" * 64,
      r"claims shape \(-2, -4\), not an array's"),
     (_raw("{'descr': '<f8', 'fortran_order': False, 'shape': (0, -5), }"), r"claims shape \(0, -5\), not an array's"),
