@@ -5,7 +5,13 @@ Builds (once, cached under --dir) a dataset in the nuScenes schema with 850 scen
 one ego_pose per sample_data, and about 1.19 M sample_annotation rows. Then times both loaders,
 each in a fresh subprocess, median of --repeat runs, and reports wall time and peak RSS.
 
+With ``--can-cache`` it times instead the built default pool's load with its CAN bus cache
+(curation.pool.nuscenes._cached_can_pose_at) against parsing every pose file, in fresh subprocesses
+under an empty ACTIVEAD_HOME of their own: the first load (which fills the cache), then the two
+alternately, --repeat times each, medians and their ratio.
+
     python bench/pool_load.py [--dir /tmp/activead-bench-trainval] [--repeat 3]
+    python bench/pool_load.py --can-cache [--repeat 3]
 """
 
 from __future__ import annotations
@@ -159,18 +165,56 @@ CHILD = {
 }
 
 
-def run_child(which: str, root: str) -> tuple[float, float, int]:
-    code = ("import time, resource; t = time.perf_counter(); " + CHILD[which].format(root=root, v=VERSION)
+CAN_CHILD = {  # each prints a digest of the frames' numeric columns, so that both are seen to agree
+    "cached": "import curation.pool.nuscenes as nu",
+    "parse": "import curation.pool.nuscenes as nu; nu._cached_can_pose_at = lambda p, t, c: nu._can_pose_at(p, t)",
+}
+CAN_LOAD = ("; p = nu.load_nuscenes({root!r}, {v!r}); import hashlib; "
+            "n = hashlib.sha256(p.frames.select_dtypes('number').to_numpy().tobytes()).hexdigest()[:12]")
+
+
+def run_child(which: str, root: str, version: str = VERSION, env=None, kind=int) -> tuple[float, float, object]:
+    body = (CAN_CHILD[which] + CAN_LOAD if which in CAN_CHILD else CHILD[which]).format(root=root, v=version)
+    code = ("import time, resource; t = time.perf_counter(); " + body
             + "; dt = time.perf_counter() - t; print(dt, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, n)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
-    return float(out[0]), float(out[1]), int(out[2])
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env=env).stdout.split()
+    return float(out[0]), float(out[1]), kind(out[2])
+
+
+def can_cache(repeat: int) -> None:
+    import tempfile
+
+    from curation.pool.default import ensure_default_pool
+    root, version = ensure_default_pool(progress=False)  # refuses, in one line, a pool not built yet
+    with tempfile.TemporaryDirectory(prefix="activead-can-cache-") as home:
+        env = {**os.environ, "ACTIVEAD_HOME": home}
+        first = run_child("cached", root, version, env, str)
+        runs = {"parse": [], "cached": []}
+        for _ in range(repeat):
+            for which in runs:
+                runs[which].append(run_child(which, root, version, env, str))
+    digests = {r[2] for rs in runs.values() for r in rs} | {first[2]}
+    print(f"default pool {root} ({version}): first load, filling the cache, {first[0]:.2f} s")
+    med = {}
+    for which, rs in runs.items():
+        med[which] = statistics.median(r[0] for r in rs)
+        print(f"{which:>7}: median {med[which]:.2f} s  runs: {', '.join(f'{r[0]:.2f}' for r in rs)} s  "
+              f"peak RSS {statistics.median(r[1] for r in rs):.0f} MiB")
+    print(f"with the cache {med['parse'] / med['cached']:.1f}x faster; frames "
+          + ("identical" if len(digests) == 1 else f"DIFFER: {sorted(digests)}") + f" ({first[2]})")
+    if len(digests) != 1:
+        raise SystemExit(1)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dir", default="/tmp/activead-bench-trainval")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--can-cache", action="store_true", help="time the default pool's CAN bus cache instead")
     a = ap.parse_args()
+    if a.can_cache:
+        return can_cache(a.repeat)
     if not os.path.exists(os.path.join(a.dir, ".complete")):
         t = time.perf_counter()
         build(a.dir)

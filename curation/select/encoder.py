@@ -14,8 +14,10 @@ from curation.io import read_npy
 from curation.pool.writer import atomic_write_bytes
 from curation.select.rasters import clip_rasters
 
+EMBED_DIM = 64  # the bottleneck's width: the label-free embeddings are (n_clips, EMBED_DIM)
 
-def train_autoencoder(x: np.ndarray, seed: int = 0, dim: int = 64, epochs: int = 20, batch_size: int = 64,
+
+def train_autoencoder(x: np.ndarray, seed: int = 0, dim: int = EMBED_DIM, epochs: int = 20, batch_size: int = 64,
                       lr: float = 1e-3) -> np.ndarray:
     """Bottleneck features (M, dim) of an autoencoder trained on x (M, C, S, S) in [0, 1]."""
     import torch
@@ -51,7 +53,8 @@ def label_free_embeddings(pool, sensor_inputs, seed: int = 0, cache_dir: str | N
     path = os.path.join(cache_dir, f"ae-{key}.npy") if cache_dir else None
     if path:
         try:  # header first, exact size, no pickle; a missing or damaged entry is trained (again) and written
-            emb = read_npy(path, ActiveADError, "embedding cache entry", dtype=np.float32, shape=(len(pool.clips), None))
+            emb = read_npy(path, ActiveADError, "embedding cache entry", dtype=np.float32,
+                           shape=(len(pool.clips), EMBED_DIM))
             if np.isfinite(emb).all():
                 return emb
         except ActiveADError:

@@ -155,3 +155,26 @@ def test_coreset_and_activeft_on_pool(pool):
     assert a.params["seed"] == 2 and a.params["temperature"] == 0.07
     with pytest.raises(SelectionError, match="larger than"):
         coreset_selection(pool, o, 5, labeled=lab)
+
+
+def test_a_planted_embedding_cache_entry_is_trained_again(pool, tmp_path):
+    """The label-free encoder's cache entry is read through curation.io.read_npy: a header whose size
+    overflows, garbage, NaNs or another shape are trained again (the same bytes) and rewritten."""
+    from curation.select.encoder import label_free_embeddings
+    from tests.builder import npy_header
+
+    def sensors(pool, ids):
+        n = int(pool.clips.loc[ids, "n_frames"].sum())
+        return (np.random.default_rng(0).random((n, 1, 32, 32)) > 0.7).astype(np.float32)
+
+    ref = label_free_embeddings(pool, sensors, seed=0, cache_dir=str(tmp_path), epochs=1)
+    (entry,) = [p for p in tmp_path.iterdir() if p.name.startswith("ae-")]
+    n = len(pool.clips)
+    for planted in (npy_header((n, 2**62), "<f4") + b"\0" * 64, b"garbage",
+                    np.full_like(ref, np.nan), ref[:, :-1].copy()):
+        if isinstance(planted, bytes):
+            entry.write_bytes(planted)
+        else:
+            np.save(entry, planted)
+        assert label_free_embeddings(pool, sensors, seed=0, cache_dir=str(tmp_path), epochs=1).tobytes() == ref.tobytes()
+        assert np.load(entry).tobytes() == ref.tobytes()  # rewritten
