@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import torch
 
-from model.lidar_bev import STRIDE, FittedLidarBEV, LidarBEVConfig, LidarBEVPlanner, losses
+from model.lidar_bev import STRIDE, FittedLidarBEV, LidarBEVConfig, LidarBEVPlanner, losses, road_dim
 from model.net import AgentBEVNet
 
 
@@ -59,7 +59,8 @@ class AgentBEVPlanner(LidarBEVPlanner):
 
     def make_net(self, cfg: AgentBEVConfig) -> AgentBEVNet:
         return AgentBEVNet(cfg.width, cfg.modes, n_agents=cfg.n_agents, dim=cfg.dim, heads=cfg.heads,
-                           half_range=cfg.half_range, cell_m=cfg.resolution * STRIDE, score_min=cfg.score_min)
+                           half_range=cfg.half_range, cell_m=cfg.resolution * STRIDE, score_min=cfg.score_min,
+                           road_dim=road_dim(cfg))
 
     def loss_fn(self, cfg: AgentBEVConfig, net: AgentBEVNet):
         def fn(out, batch):

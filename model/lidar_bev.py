@@ -9,7 +9,8 @@ revealed). With ``plan_unlabeled=True`` the plan loss also reads every unlabeled
 given to ``fit`` that shares a split with the labeled ones: a recorded ego trajectory costs no
 annotation, so only the perception losses are limited to the labeled clips (DESIGN.md §5). With
 ``ego_prior=True`` the plan head's ego branch is first fitted as the ego-status MLP and frozen
-(:func:`fit_ego_prior`; ``lidar-bev-prior``). AdamW, cosine schedule over max(epochs × batches, min_steps) optimiser steps, lr 2e-3,
+(:func:`fit_ego_prior`; ``lidar-bev-prior``). With ``map_plan=True`` the plan head also reads the
+map's drivable area along the path ahead (:func:`curation.pool.maps.road_strip`; ``map-bev``). AdamW, cosine schedule over max(epochs × batches, min_steps) optimiser steps, lr 2e-3,
 weight decay 0.01. ``device`` auto | cpu | cuda (auto: CUDA when present); checkpoints hold CPU
 tensors and no device.
 """
@@ -28,6 +29,7 @@ from curation.errors import ActiveADError
 from curation.outputs import PlannerOutputs
 from curation.planner import check_config, checked_config, load_weights
 from curation.pool import Pool
+from curation.pool.maps import STRIP_DIM, road_strip
 from model.bev import BEVConfig, load_bev
 from model.common import (
     STEP_S,
@@ -75,6 +77,7 @@ class LidarBEVConfig:
     agent_plan: int = 0            # > 0: the plan head also reads this many top detections (centre, class, score, velocity)
     plan_score: float = 0.3        # ... those scoring at least this
     ego_prior: bool = False        # True: the ego branch is fitted first as the ego-status MLP, then frozen
+    map_plan: bool = False         # True: the plan head also reads the map's drivable area ahead (road_strip)
     device: str = "auto"           # auto | cpu | cuda (run time only; not saved in checkpoints)
 
     #: what a checkpoint's config may hold (curation.planner.checked_config), inclusive
@@ -93,6 +96,16 @@ class LidarBEVConfig:
     @property
     def bev(self) -> BEVConfig:
         return BEVConfig(self.half_range, self.resolution, self.history, self.history_step_s)
+
+
+def road_dim(cfg: LidarBEVConfig) -> int:
+    """The width of the road-ahead input the plan head reads: ``STRIP_DIM`` with ``map_plan``, else 0."""
+    return STRIP_DIM if cfg.map_plan else 0
+
+
+def road_input(pool: Pool, rows: np.ndarray, cfg: LidarBEVConfig) -> np.ndarray | None:
+    """(F, STRIP_DIM) float32, the road ahead of the frame ``rows`` with ``map_plan``; else None."""
+    return road_strip(pool, rows) if cfg.map_plan else None
 
 
 # ----------------------------------------------------------------------------- targets
@@ -224,11 +237,13 @@ class FittedLidarBEV:
         for c in range(0, len(clip_ids), clips_per_chunk):
             chunk = clip_ids[c:c + clips_per_chunk]
             bev = load_bev(pool, chunk, cfg.bev, progress=progress)
-            ego = ego_state(pool, pool.frame_rows(chunk))
+            rows = pool.frame_rows(chunk)
+            ego, road = ego_state(pool, rows), road_input(pool, rows, cfg)
             with torch.no_grad():
                 for s in range(0, len(ego), 128):
                     x = bev_input(torch.from_numpy(bev[s:s + 128]).to(device))
-                    yield start + s, self.net(x, torch.from_numpy(ego[s:s + 128]).to(device))
+                    r = None if road is None else torch.from_numpy(road[s:s + 128]).to(device)
+                    yield start + s, self.net(x, torch.from_numpy(ego[s:s + 128]).to(device), r)
             start += len(ego)
 
     def predict(self, pool: Pool, clip_ids, progress: bool = False) -> PlannerOutputs:
@@ -308,7 +323,7 @@ def train_net(net: BEVNet, cfg: LidarBEVConfig, bev: torch.Tensor, tg: dict[str,
             b = torch.from_numpy(np.sort(perm[s:s + cfg.batch_size]))
             batch = {k: v[b].to(device) for k, v in tg.items()}
             x = bev_input(bev[b].to(device))
-            out = net(x, batch["ego"])
+            out = net(x, batch["ego"], batch.get("road"))
             ls = loss_fn(out, batch)
             opt.zero_grad(set_to_none=True)
             ls["total"].backward()
@@ -355,7 +370,8 @@ class LidarBEVPlanner:
 
     def make_net(self, cfg) -> BEVNet:
         return BEVNet(cfg.width, cfg.modes, velocity=cfg.velocity, agent_plan=cfg.agent_plan,
-                      half_range=cfg.half_range, cell_m=cfg.resolution * STRIDE, agent_score=cfg.plan_score)
+                      half_range=cfg.half_range, cell_m=cfg.resolution * STRIDE, agent_score=cfg.plan_score,
+                      road_dim=road_dim(cfg))
 
     def loss_fn(self, cfg, net):
         """``(out, batch) -> dict`` of losses with "total"."""
@@ -391,6 +407,8 @@ class LidarBEVPlanner:
         bev = torch.from_numpy(load_bev(pool, ids, cfg.bev, progress=progress))
         tg = {k: torch.from_numpy(v) for k, v in targets.items()}
         tg["ego"] = torch.from_numpy(ego_state(pool, rows))
+        if cfg.map_plan:
+            tg["road"] = torch.from_numpy(road_input(pool, rows, cfg))
         tg["cmd"] = torch.from_numpy(pool.command_index[rows].astype(np.int64))
         tg["ego_fut"] = torch.from_numpy(pool.ego_fut[rows].astype(np.float32))
         tg["ego_mask"] = torch.from_numpy(pool.ego_fut_mask[rows].astype(np.float32))
@@ -452,3 +470,23 @@ class LidarBEVPriorPlanner(LidarBEVPlanner):
     name = "lidar-bev-prior"
     config_cls = LidarBEVPriorConfig
     fitted_cls = FittedLidarBEVPrior
+
+
+@dataclass
+class MapBEVConfig(LidarBEVConfig):
+    map_plan: bool = True          # the plan head also reads the map's drivable area ahead
+
+
+class FittedMapBEV(FittedLidarBEV):
+    name = "map-bev"
+
+
+class MapBEVPlanner(LidarBEVPlanner):
+    """lidar-bev whose plan head also reads the road ahead from the pool's map (DESIGN.md §5):
+    the drivable share of three lateral bands at 24 distances ahead of each key frame
+    (:func:`curation.pool.maps.road_strip`). The map is the dataset's, on every clip, and costs no
+    annotation; labels still reach the planner only through the Oracle. Registered as ``map-bev``."""
+
+    name = "map-bev"
+    config_cls = MapBEVConfig
+    fitted_cls = FittedMapBEV

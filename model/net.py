@@ -58,7 +58,9 @@ def _conv(cin, cout, stride=1, k=3):
 
 
 class BEVNet(nn.Module):
-    """Input (B, 8, S/2, S/2) from :func:`bev_input` and (B, 6) ego state. ``forward`` returns a dict:
+    """Input (B, 8, S/2, S/2) from :func:`bev_input`, (B, 6) ego state and, with ``road_dim`` > 0, (B,
+    road_dim) the road ahead (:func:`curation.pool.maps.road_strip`), which the plan head reads
+    beside the pooled feature and the ego state. ``forward`` returns a dict:
     feat (B, c, S/4, S/4); heat (B, 3, S/4, S/4) logits; plan (B, 3, 6, 2) m (constant velocity
     plus learned residuals from the ego state and from the BEV feature with the ego state); embedding (B, 128), the pooled 4 × 4 feature the plan head reads.
     ``agent_heads(feat at cells)`` gives box (N, 6), motion (N, K, 6, 2) m cumulative from the
@@ -68,7 +70,7 @@ class BEVNet(nn.Module):
 
     def __init__(self, width: int = 16, modes: int = 6, in_ch: int = 8, motion_scale: float = 5.0,
                  velocity: bool = False, agent_plan: int = 0, half_range: float = 32.0, cell_m: float = 2.0,
-                 agent_score: float = 0.3):
+                 agent_score: float = 0.3, road_dim: int = 0):
         super().__init__()
         c = width
         self.modes, self.motion_scale, self.velocity = modes, motion_scale, velocity
@@ -86,7 +88,8 @@ class BEVNet(nn.Module):
         if agent_plan:      # DeepSets over the top detections: position, class, score, velocity (detached)
             self.agent_enc = nn.Sequential(nn.Linear(2 + N_CLASSES + 1 + 2 + 6, 64), nn.ReLU(inplace=True),
                                            nn.Linear(64, 64))
-        self.plan = nn.Sequential(nn.Linear(8 * 16 + 6 + n_enc, 128), nn.ReLU(inplace=True), nn.Linear(128, 36))
+        self.road_dim = road_dim
+        self.plan = nn.Sequential(nn.Linear(8 * 16 + 6 + n_enc + road_dim, 128), nn.ReLU(inplace=True), nn.Linear(128, 36))
         self.ego_plan = nn.Sequential(nn.Linear(6, 64), nn.ReLU(inplace=True), nn.Linear(64, 64), nn.ReLU(inplace=True),
                                       nn.Linear(64, 36))
         for head in (self.plan, self.ego_plan):
@@ -94,7 +97,10 @@ class BEVNet(nn.Module):
             nn.init.zeros_(head[-1].bias)
         self.register_buffer("times", torch.as_tensor(TIMES, dtype=torch.float32), persistent=False)
 
-    def forward(self, bev: torch.Tensor, ego: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(self, bev: torch.Tensor, ego: torch.Tensor, road: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        if self.road_dim and (road is None or road.shape != (ego.shape[0], self.road_dim)):
+            raise ValueError(f"this net's plan head reads the road ahead: expected road ({ego.shape[0]}, "
+                             f"{self.road_dim}), got {None if road is None else tuple(road.shape)}")
         f1 = self.s1(self.stem(bev))
         f2 = self.s2(f1)
         emb = self.squeeze(f2).flatten(1)             # (B, 128): 8 channels on a 4 × 4 grid of 16 m cells
@@ -105,6 +111,8 @@ class BEVNet(nn.Module):
         plan_in = [emb, ego]
         if self.n_plan_agents:
             plan_in.append(self.encode_agents(f, heat, ego))
+        if self.road_dim:
+            plan_in.append(road)
         plan = base + (self.ego_plan(ego) + self.plan(torch.cat(plan_in, dim=1))).view(-1, 3, 6, 2)
         return {"feat": f, "heat": heat, "plan": plan, "embedding": emb}
 
@@ -160,8 +168,8 @@ class AgentBEVNet(BEVNet):
     """
 
     def __init__(self, width: int = 16, modes: int = 6, n_agents: int = 16, dim: int = 64, heads: int = 4,
-                 half_range: float = 32.0, cell_m: float = 2.0, score_min: float = 0.1):
-        super().__init__(width, modes)
+                 half_range: float = 32.0, cell_m: float = 2.0, score_min: float = 0.1, road_dim: int = 0):
+        super().__init__(width, modes, road_dim=road_dim)
         c, K = width, modes
         self.n_agents, self.dim, self.n_heads = n_agents, dim, heads
         self.half_range, self.cell_m, self.score_min = half_range, cell_m, score_min
@@ -186,8 +194,8 @@ class AgentBEVNet(BEVNet):
         grid = torch.stack([pts[..., 1], pts[..., 0]], -1) / self.half_range     # (W = y, H = x), in [-1, 1)
         return torch.nn.functional.grid_sample(m, grid, align_corners=False).permute(0, 2, 3, 1)
 
-    def forward(self, bev: torch.Tensor, ego: torch.Tensor) -> dict[str, torch.Tensor]:
-        out = super().forward(bev, ego)
+    def forward(self, bev: torch.Tensor, ego: torch.Tensor, road: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        out = super().forward(bev, ego, road)
         f, heat, anchor = out["feat"], out["heat"], out["plan"]
         B, G, N = f.shape[0], f.shape[-1], self.n_agents
         # --- the anchor path of each command: waypoints and the midpoints before them

@@ -12,6 +12,7 @@ from multiprocessing import get_context
 import numpy as np
 
 from curation.errors import ActiveADError
+from curation.pool.maps import MAP_RESOLUTION
 from curation.sim.conditions import SPLITS, plan_runs
 from curation.sim.lidar import DEFAULT_AZIMUTHS
 from curation.sim.town import LOCATIONS, Town, build_town, drivable_mask, lane_shapes
@@ -19,7 +20,6 @@ from curation.sim.town import LOCATIONS, Town, build_town, drivable_mask, lane_s
 T0_US = 1_700_000_000_000_000   # the first clip's first key frame, µs (fixed: no wall clock)
 CLIP_GAP_US = 60_000_000        # clips start 60 s apart
 RENDER_CHUNK = 8                # clips per LiDAR task
-MAP_RESOLUTION = 0.1            # m per pixel of the drivable mask (the devkit's MapMask default)
 LANES_FORMAT = "activead.lanes/v1"
 SIM_RECORD = "sim_clips.json"   # the simulator's own record of each clip (provenance, tests)
 AZIMUTH_RANGE = (36, 2160)      # allowed LiDAR columns per ring (10° to 1/6°)

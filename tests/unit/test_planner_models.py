@@ -13,11 +13,13 @@ from tests.builder import clip_of as _clip
 
 
 def test_registry_names():
-    for name in ("lidar-bev", "lidar-bev-free", "lidar-bev-prior", "agent-bev", "motion-bev", "constant-velocity", "ego-mlp"):
+    for name in ("lidar-bev", "lidar-bev-free", "lidar-bev-prior", "map-bev", "agent-bev", "motion-bev",
+                 "constant-velocity", "ego-mlp"):
         p = get_planner(name)
         assert isinstance(p, Planner) and p.name == name
     assert get_planner("lidar-bev-free").config.plan_unlabeled and not get_planner("lidar-bev").config.plan_unlabeled
     assert get_planner("lidar-bev-prior").config.ego_prior and not get_planner("lidar-bev").config.ego_prior
+    assert get_planner("map-bev").config.map_plan and not get_planner("lidar-bev").config.map_plan
 
 
 def test_ego_prior_is_the_ego_mlp_fitted_on_the_same_frames_and_stays_frozen(pool, tmp_path):
