@@ -17,18 +17,20 @@ from __future__ import annotations
 import os
 import struct
 import threading
-import warnings
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
 
 from curation.errors import PoolError
+from curation.io import open_regular
 from curation.pool.jsontable import read_small
-from curation.pool.paths import resolve_inside
+from curation.pool.paths import resolve_inside, unsafe_relpaths
 
 MAP_RESOLUTION = 0.1          # m per pixel of a semantic-prior mask (the devkit's MapMask default)
 COARSE = 5                    # pixels per side of the cell the mask is reduced to (0.5 m)
-MAX_MAP_PIXELS = 1 << 30      # pixels one mask may claim (the default pool's largest holds 164 M)
+MAX_MAP_PIXELS = 1 << 31      # pixels one mask may claim, decoded at one byte each (nuScenes' largest
+                              # location, 3.2 x 3.7 km, is about 1.2 G at 0.1 m; the default pool's 164 M)
 STRIP_X = np.arange(2.0, 49.0, 2.0)       # (24,) m ahead
 STRIP_Y = np.arange(-12.0, 13.0, 2.0)     # (13,) m to the left
 BANDS = ((0, 4), (4, 9), (9, 13))         # STRIP_Y index ranges: right (y <= -6), own road (|y| <= 4), left (y >= 6)
@@ -39,11 +41,13 @@ _PNG = b"\x89PNG\r\n\x1a\n"
 @dataclass(frozen=True)
 class CoarseMask:
     """A location's drivable mask reduced to ``COARSE`` × ``COARSE`` pixel cells: ``cells`` (h, w)
-    bool, a cell drivable where most of its pixels are; ``top_m`` the mask's height in m (the global
-    y of its first row's top edge); ``cell_m`` m per cell."""
+    bool, a cell drivable where most of its pixels are (of those it holds, at the right and bottom
+    edges); ``top_m`` and ``width_m`` the mask's height and width in m (its first row's top edge is
+    at global y = top_m, its first column's left edge at x = 0); ``cell_m`` m per cell."""
 
     cells: np.ndarray
     top_m: float
+    width_m: float
     cell_m: float
 
     def __post_init__(self):
@@ -55,7 +59,7 @@ class CoarseMask:
         c = np.floor(x / self.cell_m).astype(np.int64)
         r = np.floor((self.top_m - y) / self.cell_m).astype(np.int64)
         h, w = self.cells.shape
-        ok = (c >= 0) & (c < w) & (r >= 0) & (r < h)
+        ok = (c >= 0) & (c < w) & (r >= 0) & (r < h) & (x < self.width_m) & (y > 0)
         out = np.zeros(x.shape, dtype=bool)
         out[ok] = self.cells[r[ok], c[ok]]
         return out
@@ -65,54 +69,51 @@ _memo: dict[tuple, CoarseMask] = {}
 _lock = threading.Lock()
 
 
-def _png_size(path: str) -> tuple[int, int]:
-    """(width, height) from a PNG's IHDR, before anything is decoded."""
-    try:
-        with open(path, "rb") as f:
-            head = f.read(24)
-    except OSError as e:
-        raise PoolError(f"cannot read the map mask ({e.strerror})", path=path) from None
-    if len(head) < 24 or head[:8] != _PNG or head[12:16] != b"IHDR":
+def _ihdr(head: bytes, path: str) -> tuple[int, int]:
+    """(width, height) from a PNG's first 26 bytes, which must be an 8-bit or 1-bit grayscale image
+    (what the devkit's masks and the simulated pool's are) of at most ``MAX_MAP_PIXELS``."""
+    if len(head) < 26 or head[:8] != _PNG or head[12:16] != b"IHDR":
         raise PoolError("the map mask is not a PNG file", path=path)
-    return struct.unpack(">II", head[16:24])
+    w, h = struct.unpack(">II", head[16:24])
+    depth, colour = head[24], head[25]
+    if colour != 0 or depth not in (1, 8):
+        raise PoolError(f"the map mask must be an 8-bit or 1-bit grayscale PNG (colour type {colour}, "
+                        f"bit depth {depth})", path=path)
+    if not (0 < w and 0 < h and w * h <= MAX_MAP_PIXELS):
+        raise PoolError(f"the map mask claims {w} x {h} pixels (at most {MAX_MAP_PIXELS} are read)", path=path)
+    return w, h
 
 
 def coarse_mask(path: str) -> CoarseMask:
     """The mask PNG at ``path`` (MapMask's placement), reduced to 0.5 m cells; memoised per file
-    (path, size, mtime). A file that is not a PNG, claims more than ``MAX_MAP_PIXELS`` or does not
-    decode is one PoolError naming it."""
-    from PIL import Image
+    (path, size, mtime). The file is opened once (a regular file, never waited on), its header read
+    and bounded before anything is decoded, and decoded from the same handle without touching PIL's
+    process-wide limits. A file that is not such a PNG, claims more than ``MAX_MAP_PIXELS`` or does
+    not decode is one PoolError naming it."""
+    from PIL import PngImagePlugin
 
-    st = os.stat(path)
-    key = (path, st.st_size, st.st_mtime_ns)
-    with _lock:
-        if key in _memo:
-            return _memo[key]
-        w, h = _png_size(path)
-        if not (0 < w and 0 < h and w * h <= MAX_MAP_PIXELS):
-            raise PoolError(f"the map mask claims {w} x {h} pixels (at most {MAX_MAP_PIXELS} are read)", path=path)
-        old = Image.MAX_IMAGE_PIXELS
-        Image.MAX_IMAGE_PIXELS = None          # the size is bounded above, before PIL decodes anything
+    with open_regular(path, "map mask", lambda m: PoolError(m, path=path)) as f:
+        st = os.fstat(f.fileno())
+        key = (path, st.st_size, st.st_mtime_ns)
+        with _lock:
+            if key in _memo:
+                return _memo[key]
+        w, h = _ihdr(f.read(26), path)
+        f.seek(0)
         try:
-            with warnings.catch_warnings(), Image.open(path) as im:
-                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-                a = np.asarray(im.convert("L") if im.mode != "L" else im)
-        except (OSError, ValueError, SyntaxError) as e:
+            im = PngImagePlugin.PngImageFile(f)
+            if im.size != (w, h):
+                raise ValueError(f"decoded size {im.size} differs from the header's {(w, h)}")
+            im = im.convert("L") if im.mode != "L" else im
+            cells = np.asarray(im.reduce(COARSE)) > 127        # the mean of each cell's pixels
+        except (OSError, ValueError, SyntaxError, EOFError, zlib.error) as e:
             raise PoolError(f"the map mask does not decode as a PNG image ({e})", path=path) from None
-        finally:
-            Image.MAX_IMAGE_PIXELS = old
-        drivable = a > 127
-        del a
-        H, W = drivable.shape
-        ph, pw = -H % COARSE, -W % COARSE
-        if ph or pw:
-            drivable = np.pad(drivable, ((0, ph), (0, pw)))
-        votes = drivable.reshape(drivable.shape[0] // COARSE, COARSE, -1, COARSE).sum((1, 3), dtype=np.int32)
-        m = CoarseMask(votes * 2 > COARSE * COARSE, top_m=H * MAP_RESOLUTION, cell_m=COARSE * MAP_RESOLUTION)
+    m = CoarseMask(cells, top_m=h * MAP_RESOLUTION, width_m=w * MAP_RESOLUTION, cell_m=COARSE * MAP_RESOLUTION)
+    with _lock:
         if len(_memo) >= 8:
             _memo.pop(next(iter(_memo)))
         _memo[key] = m
-        return m
+    return m
 
 
 def location_masks(dataroot: str, version: str, locations) -> dict[str, str]:
@@ -122,12 +123,15 @@ def location_masks(dataroot: str, version: str, locations) -> dict[str, str]:
     logs = read_small(os.path.join(tables, "log.json"), ("token", "location"))
     maps_path = os.path.join(tables, "map.json")
     maps = read_small(maps_path, ("token", "log_tokens", "filename"))
-    loc_of_log = {str(r["token"]): r["location"] for r in logs}
+    loc_of_log = {str(r["token"]): r["location"] for r in logs if isinstance(r["location"], str)}
     found: dict[str, str] = {}
     for r in maps:
         if not isinstance(r["log_tokens"], list) or not isinstance(r["filename"], str):
             raise PoolError("log_tokens must be a list and filename a string", path=maps_path,
                             token=str(r["token"]), field="log_tokens" if not isinstance(r["log_tokens"], list) else "filename")
+        if unsafe_relpaths([r["filename"]])[0]:
+            raise PoolError(f"{r['filename']!r} is not a path inside the dataroot", path=maps_path,
+                            token=str(r["token"]), field="filename")
         for t in r["log_tokens"]:
             loc = loc_of_log.get(str(t))
             if loc in locations and loc not in found:
@@ -149,6 +153,10 @@ def road_strip(pool, rows: np.ndarray) -> np.ndarray:
     fr = pool.frames
     loc = pool.clips["location"].reindex(fr["clip_id"].to_numpy()[rows]).to_numpy(dtype=object)
     src = pool.source
+    bad = [v for v in loc if not isinstance(v, str)]
+    if bad:
+        raise PoolError(f"a scene's log has location {bad[0]!r}, not a name (the road ahead needs its map)",
+                        path=os.path.join(src.dataroot, src.version, "log.json"), field="location")
     files = location_masks(src.dataroot, src.version, set(loc))
     X, Y = np.meshgrid(STRIP_X, STRIP_Y, indexing="ij")                  # (24, 13)
     x, y, yaw = (fr[k].to_numpy(dtype=np.float64)[rows] for k in ("x", "y", "yaw"))

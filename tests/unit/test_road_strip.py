@@ -33,9 +33,11 @@ def _world(root, lanes=(EAST_WEST, NORTH_SOUTH), version="v1.0-t", filename="map
     with open(os.path.join(root, version, "map.json"), "w") as f:
         json.dump([{"token": "map-1", "log_tokens": ["log-1"], "category": "semantic_prior", "filename": filename}], f)
     path = os.path.join(root, filename)
-    if png is not None:
+    if png:
         with open(path, "wb") as f:
             f.write(png)
+    elif png is not None:                 # b"": no file at all
+        pass
     elif os.path.dirname(os.path.realpath(path)).startswith(os.path.realpath(root)):
         Image.fromarray(drivable_mask(list(lanes), EXTENT, maps.MAP_RESOLUTION)).save(path)
     return str(root), version
@@ -60,7 +62,6 @@ def test_a_crossing_road_shows_in_the_side_bands_at_its_distance(tmp_path):
     strip = road_strip(_pool(root, version, [(40.0, 50.0, 0.0), (74.0, 20.0, np.pi / 2)]), np.arange(2))
     assert strip.shape == (2, STRIP_DIM) and strip.dtype == np.float32
     b = _bands(strip)
-    ahead = np.arange(len(STRIP_X))
     cross_east = (STRIP_X >= 30) & (STRIP_X <= 36)          # x = 70 .. 76 m, inside 69 .. 79 m
     np.testing.assert_array_equal(b[0, :, 1], 1.0)          # the ego's own road all the way
     assert (b[0, cross_east, 0] == 1).all() and (b[0, cross_east, 2] == 1).all()
@@ -68,7 +69,7 @@ def test_a_crossing_road_shows_in_the_side_bands_at_its_distance(tmp_path):
     cross_north = (STRIP_X >= 28) & (STRIP_X <= 32)         # y = 48 .. 52 m, inside 45 .. 55 m
     assert (b[1, cross_north, 0] == 1).all() and (b[1, cross_north, 2] == 1).all()
     assert (b[1, (STRIP_X < 24) | (STRIP_X > 36), ::2] == 0).all()
-    assert (b[1, ahead[STRIP_X <= 76], 1] == 1).all()       # the north-south road, up to the map's edge (y = 100)
+    np.testing.assert_array_equal(b[1, :, 1], 1.0)          # the north-south road all the way (y = 22 .. 68 m)
 
 
 def test_left_is_left_and_the_map_ends_undrivable(tmp_path):
@@ -96,23 +97,43 @@ def test_an_edited_mask_is_read_again(tmp_path):
     assert _bands(before)[0, :, ::2].sum() > 0 and after[0, :, ::2].sum() == 0
 
 
+def test_the_edge_cells_count_only_the_pixels_they_hold(tmp_path):
+    """A 13 x 12 pixel mask (not a multiple of the 5-pixel cell): its bottom-right 3 x 2 pixels are
+    drivable, which is all of the last cell holds; past the mask's right and bottom edges nothing is."""
+    from PIL import Image
+    a = np.zeros((12, 13), np.uint8)
+    a[10:, 10:] = 255
+    Image.fromarray(a).save(tmp_path / "m.png")
+    m = maps.coarse_mask(str(tmp_path / "m.png"))
+    assert m.cells.shape == (3, 3) and m.cells.sum() == 1 and m.cells[2, 2]
+    x = np.array([1.15, 1.29, 1.31, 1.15, 0.5])             # m; the mask spans x 0 .. 1.3, y 0 .. 1.2
+    y = np.array([0.15, 0.01, 0.15, -0.01, 0.15])
+    np.testing.assert_array_equal(m.at(x, y), [True, True, False, False, False])
+
+
 def _png_chunk(kind: bytes, data: bytes) -> bytes:
     return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
 
 
-def _png(w: int, h: int, body: bytes = b"") -> bytes:
-    ihdr = _png_chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0))
+def _png(w: int, h: int, body: bytes = b"", colour: int = 0) -> bytes:
+    ihdr = _png_chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, colour, 0, 0, 0))
     return b"\x89PNG\r\n\x1a\n" + ihdr + (_png_chunk(b"IDAT", body) if body else b"") + _png_chunk(b"IEND", b"")
 
 
 @pytest.mark.parametrize("case, expect", [
     ("no-map-table", "map.json: table not found"),
     ("location-not-covered", "no map record covers location 'elsewhere'"),
-    ("outside-dataroot", "resolves outside the dataroot"),
+    ("outside-dataroot", "'../outside.png' is not a path inside the dataroot"),
     ("not-a-png", "the map mask is not a PNG file"),
     ("claims-too-many-pixels", "claims 1048576 x 1048576 pixels"),
     ("does-not-decode", "does not decode as a PNG image"),
     ("log-tokens-not-a-list", "log_tokens must be a list"),
+    ("nul-in-filename", "is not a path inside the dataroot"),
+    ("symlink-outside", "resolves outside the dataroot"),
+    ("directory-as-mask", "is a directory"),
+    ("fifo-as-mask", "not a regular file"),
+    ("colour-png", "must be an 8-bit or 1-bit grayscale PNG (colour type 6"),
+    ("location-not-a-name", "has location ['town'], not a name"),
 ])
 def test_a_hostile_map_is_one_line_naming_the_file(tmp_path, case, expect, no_hang):
     root, version = str(tmp_path / "root"), "v1.0-t"
@@ -125,12 +146,28 @@ def test_a_hostile_map_is_one_line_naming_the_file(tmp_path, case, expect, no_ha
         _world(root, png=_png(1 << 20, 1 << 20, zlib.compress(bytes(1000))))
     elif case == "does-not-decode":
         _world(root, png=_png(64, 64, b"not zlib data at all"))
+    elif case == "nul-in-filename":
+        _world(root, filename="maps/m\x00.png", png=b"")
+    elif case == "colour-png":            # a 32768^2 RGBA claim: 4 GB decoded from a few bytes
+        _world(root, png=_png(1 << 15, 1 << 15, zlib.compress(bytes(1000)), colour=6))
     else:
         _world(root)
+    mask = os.path.join(root, "maps/m.png")
+    if case == "symlink-outside":
+        os.replace(mask, tmp_path / "elsewhere.png")
+        os.symlink(tmp_path / "elsewhere.png", mask)
+    elif case == "directory-as-mask":
+        os.remove(mask)
+        os.mkdir(mask)
+    elif case == "fifo-as-mask":
+        os.remove(mask)
+        os.mkfifo(mask)
     if case == "no-map-table":
         os.remove(os.path.join(root, version, "map.json"))
     if case == "location-not-covered":
         location = "elsewhere"
+    if case == "location-not-a-name":
+        location = ["town"]
     if case == "log-tokens-not-a-list":
         with open(os.path.join(root, version, "map.json"), "w") as f:
             json.dump([{"token": "map-1", "log_tokens": "log-1", "filename": "maps/m.png"}], f)
@@ -213,6 +250,11 @@ def test_map_bev_contract_seed_and_checkpoint(pool, tmp_path):
     out = a.predict(pool, clips)
     assert out.ego_plan.shape[1:] == (3, 6, 2) and np.isfinite(out.ego_plan).all()
     a.save(str(tmp_path / "m.ckpt"))
-    back = get_planner("map-bev").load(str(tmp_path / "m.ckpt"))
-    assert back.config.map_plan
-    np.testing.assert_array_equal(back.predict(pool, clips).ego_plan, out.ego_plan)
+    np.testing.assert_array_equal(get_planner("map-bev").load(str(tmp_path / "m.ckpt")).predict(pool, clips).ego_plan,
+                                  out.ego_plan)
+    # the option travels in the checkpoint: lidar-bev (off by default) trained with it loads with it
+    c = get_planner("lidar-bev", epochs=1, width=8, map_plan=True).fit(pool, train, Oracle(pool), seed=3)
+    c.save(str(tmp_path / "c.ckpt"))
+    back = get_planner("lidar-bev").load(str(tmp_path / "c.ckpt"))
+    assert back.config.map_plan and back.net.road_dim == STRIP_DIM
+    np.testing.assert_array_equal(back.predict(pool, clips).ego_plan, c.predict(pool, clips).ego_plan)
