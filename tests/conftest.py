@@ -25,6 +25,19 @@ def copy(dataset, tmp_path):
     return str(dst), version
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _session_home(tmp_path_factory):
+    """The same for module- and session-scoped fixtures (the known-answer Pool, whose load writes the
+    CAN bus cache), which are set up before any test's own home: one home for the whole session."""
+    if os.environ.get("ACTIVEAD_TEST_KEEP_HOME"):
+        yield
+        return
+    mp = pytest.MonkeyPatch()
+    mp.setenv("ACTIVEAD_HOME", str(tmp_path_factory.mktemp("session-home") / "activead-home"))
+    yield
+    mp.undo()
+
+
 @pytest.fixture(autouse=True)
 def _isolated_home(tmp_path_factory, monkeypatch):
     """Never touch the user's cache: the default pool lives under a per-test ACTIVEAD_HOME, beside the
