@@ -233,12 +233,13 @@ class FittedLidarBEV:
         device = resolve_device(cfg.device)
         clip_ids = list(clip_ids)
         self.net.to(device).eval()
+        road_all = road_input(pool, pool.frame_rows(clip_ids), cfg)   # the map's tables and masks read once
         start = 0
         for c in range(0, len(clip_ids), clips_per_chunk):
             chunk = clip_ids[c:c + clips_per_chunk]
             bev = load_bev(pool, chunk, cfg.bev, progress=progress)
-            rows = pool.frame_rows(chunk)
-            ego, road = ego_state(pool, rows), road_input(pool, rows, cfg)
+            ego = ego_state(pool, pool.frame_rows(chunk))
+            road = None if road_all is None else road_all[start:start + len(ego)]
             with torch.no_grad():
                 for s in range(0, len(ego), 128):
                     x = bev_input(torch.from_numpy(bev[s:s + 128]).to(device))
