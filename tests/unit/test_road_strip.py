@@ -111,6 +111,18 @@ def test_the_edge_cells_count_only_the_pixels_they_hold(tmp_path):
     np.testing.assert_array_equal(m.at(x, y), [True, True, False, False, False])
 
 
+def test_a_one_bit_mask_reads_as_its_eight_bit_twin(tmp_path):
+    from PIL import Image
+    a = drivable_mask([EAST_WEST, NORTH_SOUTH], EXTENT, maps.MAP_RESOLUTION)
+    Image.fromarray(a).save(tmp_path / "m8.png")
+    Image.fromarray(a).convert("1").save(tmp_path / "m1.png")
+    with open(tmp_path / "m1.png", "rb") as f:
+        assert f.read(26)[24:26] == bytes([1, 0])           # bit depth 1, grayscale
+    eight, one = maps.coarse_mask(str(tmp_path / "m8.png")), maps.coarse_mask(str(tmp_path / "m1.png"))
+    assert eight.cells.any()
+    np.testing.assert_array_equal(one.cells, eight.cells)
+
+
 def _png_chunk(kind: bytes, data: bytes) -> bytes:
     return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
 
@@ -128,6 +140,7 @@ def _png(w: int, h: int, body: bytes = b"", colour: int = 0) -> bytes:
     ("claims-too-many-pixels", "claims 1048576 x 1048576 pixels"),
     ("does-not-decode", "does not decode as a PNG image"),
     ("log-tokens-not-a-list", "log_tokens must be a list"),
+    ("filename-not-a-string", "log_tokens must be a list and filename a string"),
     ("nul-in-filename", "is not a path inside the dataroot"),
     ("symlink-outside", "resolves outside the dataroot"),
     ("directory-as-mask", "is a directory"),
@@ -168,9 +181,11 @@ def test_a_hostile_map_is_one_line_naming_the_file(tmp_path, case, expect, no_ha
         location = "elsewhere"
     if case == "location-not-a-name":
         location = ["town"]
-    if case == "log-tokens-not-a-list":
+    if case in ("log-tokens-not-a-list", "filename-not-a-string"):
+        record = {"token": "map-1", "log_tokens": ["log-1"], "filename": 5} if case == "filename-not-a-string" else \
+            {"token": "map-1", "log_tokens": "log-1", "filename": "maps/m.png"}
         with open(os.path.join(root, version, "map.json"), "w") as f:
-            json.dump([{"token": "map-1", "log_tokens": "log-1", "filename": "maps/m.png"}], f)
+            json.dump([record], f)
     with pytest.raises(PoolError) as e:
         road_strip(_pool(root, version, [(40.0, 50.0, 0.0)], location), np.arange(1))
     msg = str(e.value)
