@@ -11,7 +11,7 @@ revealed), and lidar-bev-free (``plan_unlabeled: true``: the plan loss also on t
 clips, whose recorded trajectories cost nothing; boxes only for the budget's clips), and
 lidar-bev-prior (``ego_prior: true``: the plan head's ego branch fitted first as the ego-status MLP
 and frozen), and map-bev / map-bev-nolabels (``map_plan: true``: the plan head also reads the map's
-drivable area ahead, ``curation.pool.maps.road_strip``).
+drivable area ahead, ``curation.pool.maps.road_strip``), and map-bev-prior (both).
 Budgets are fractions of the train split: 1.0 is every clip, below it a random choice of
 round(b · n) clips (``random_selection`` with the row's seed). Each (planner, budget, seed) trains
 once (fit seed = seed) and is evaluated on every ``--eval-splits`` split; the JSON
@@ -56,8 +56,9 @@ VARIANTS = {
     "motion-bev-nolabels": ("motion-bev", {"labels": False}),
     "map-bev": ("map-bev", {}),
     "map-bev-nolabels": ("map-bev", {"labels": False}),
+    "map-bev-prior": ("map-bev-prior", {}),
 }
-LEARNED_EPOCHS = ("lidar-bev", "lidar-bev-prior", "agent-bev", "motion-bev", "map-bev")    # the planners --epochs applies to
+LEARNED_EPOCHS = ("lidar-bev", "lidar-bev-prior", "agent-bev", "motion-bev", "map-bev", "map-bev-prior")    # the planners --epochs applies to
 METRICS = [f"{m}_{h}" for m in ("L2", "col") for h in ("1s", "2s", "3s", "avg")]
 
 

@@ -491,3 +491,21 @@ class MapBEVPlanner(LidarBEVPlanner):
     name = "map-bev"
     config_cls = MapBEVConfig
     fitted_cls = FittedMapBEV
+
+
+@dataclass
+class MapBEVPriorConfig(MapBEVConfig):
+    ego_prior: bool = True         # the ego branch fitted first as the ego-status MLP, then frozen
+
+
+class FittedMapBEVPrior(FittedLidarBEV):
+    name = "map-bev-prior"
+
+
+class MapBEVPriorPlanner(LidarBEVPlanner):
+    """map-bev with ``ego_prior`` on (DESIGN.md §5): lidar-bev-prior's converged, frozen ego branch,
+    and a plan head that also reads the road ahead. Registered as ``map-bev-prior``."""
+
+    name = "map-bev-prior"
+    config_cls = MapBEVPriorConfig
+    fitted_cls = FittedMapBEVPrior

@@ -7,28 +7,33 @@ import torch
 from curation.oracle import Oracle
 from curation.outputs import load_outputs, save_outputs
 from curation.planner import FittedPlanner, Planner, get_planner
+from curation.pool.maps import STRIP_DIM
 from model.common import CheckpointError
 from model.lidar_bev import LidarBEVPlanner
 from tests.builder import clip_of as _clip
 
 
 def test_registry_names():
-    for name in ("lidar-bev", "lidar-bev-free", "lidar-bev-prior", "map-bev", "agent-bev", "motion-bev",
-                 "constant-velocity", "ego-mlp"):
+    for name in ("lidar-bev", "lidar-bev-free", "lidar-bev-prior", "map-bev", "map-bev-prior", "agent-bev",
+                 "motion-bev", "constant-velocity", "ego-mlp"):
         p = get_planner(name)
         assert isinstance(p, Planner) and p.name == name
     assert get_planner("lidar-bev-free").config.plan_unlabeled and not get_planner("lidar-bev").config.plan_unlabeled
     assert get_planner("lidar-bev-prior").config.ego_prior and not get_planner("lidar-bev").config.ego_prior
     assert get_planner("map-bev").config.map_plan and not get_planner("lidar-bev").config.map_plan
+    both = get_planner("map-bev-prior").config
+    assert both.map_plan and both.ego_prior and not get_planner("map-bev").config.ego_prior
 
 
-def test_ego_prior_is_the_ego_mlp_fitted_on_the_same_frames_and_stays_frozen(pool, tmp_path):
+@pytest.mark.parametrize("name", ["lidar-bev-prior", "map-bev-prior"])
+def test_ego_prior_is_the_ego_mlp_fitted_on_the_same_frames_and_stays_frozen(pool, tmp_path, name):
     """``ego_prior``: the ego branch is the ego-status MLP fitted on the labeled frames (the same
     weights, bit for bit), training leaves it as it was, the BEV branch still trains, and the
-    checkpoint reloads to the same plans."""
+    checkpoint reloads to the same plans; map-bev-prior's plan head reads the road besides."""
     train = [_clip(pool, n) for n in ("scene-0001", "scene-0002", "scene-0004")]
     mlp = get_planner("ego-mlp").fit(pool, train, Oracle(pool), seed=5).net.net.state_dict()
-    a = get_planner("lidar-bev-prior", epochs=2).fit(pool, train, Oracle(pool), seed=5)
+    a = get_planner(name, epochs=2).fit(pool, train, Oracle(pool), seed=5)
+    assert a.net.road_dim == (STRIP_DIM if name == "map-bev-prior" else 0)
     ego = a.net.ego_plan.state_dict()
     assert set(ego) == set(mlp)
     for k in mlp:
@@ -39,9 +44,9 @@ def test_ego_prior_is_the_ego_mlp_fitted_on_the_same_frames_and_stays_frozen(poo
     clips = [_clip(pool, "scene-0003")]
     path = str(tmp_path / "prior.pt")
     a.save(path)
-    np.testing.assert_array_equal(get_planner("lidar-bev-prior").load(path).predict(pool, clips).ego_plan,
+    np.testing.assert_array_equal(get_planner(name).load(path).predict(pool, clips).ego_plan,
                                   a.predict(pool, clips).ego_plan)
-    c = get_planner("lidar-bev-prior", epochs=2).fit(pool, train, Oracle(pool), seed=5)
+    c = get_planner(name, epochs=2).fit(pool, train, Oracle(pool), seed=5)
     for k, v in a.net.state_dict().items():
         assert torch.equal(v, c.net.state_dict()[k]), k
 
