@@ -54,6 +54,10 @@ METRICS = ("L2_1s", "L2_2s", "L2_3s", "L2_avg", "col_1s", "col_2s", "col_3s", "c
 #: The distributions whose versions a benchmark call records: a reset machine that installs other
 #: versions can train the same round to other numbers (bench/results/2026-12-24/paper-prior).
 RECORDED_PACKAGES = ("activead", "torch", "numpy", "pandas", "pyarrow", "scipy", "eclipse-sumo", "libsumo", "sumolib")
+#: The variables that pick the CPU kernels torch's float arithmetic runs on: with the same code, pool
+#: and seed, the ego-status MLP trains to another val L2 under another MKL code path
+#: (bench/results/2026-12-25/numeric-env), so a call records them beside the CPU.
+NUMERIC_ENV = ("MKL_CBWR", "MKL_ENABLE_INSTRUCTIONS", "ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA")
 
 
 def tables_digest(pool: Pool) -> str | None:
@@ -75,10 +79,30 @@ def tables_digest(pool: Pool) -> str | None:
     return h.hexdigest()
 
 
+def cpu_record() -> dict:
+    """The CPU and the kernels torch picks on it: ``model`` (/proc/cpuinfo's first "model name", else
+    :func:`platform.processor`, None if neither says), ``torch_capability`` (the ISA torch's own
+    kernels dispatch to, e.g. "AVX512"), ``mkl`` (whether torch has MKL) and ``env``, the
+    :data:`NUMERIC_ENV` variables as set (None where unset)."""
+    import platform
+
+    import torch
+    model = None
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            model = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), None)
+    except OSError:
+        pass
+    return {"model": model or platform.processor() or None,
+            "torch_capability": torch.backends.cpu.get_cpu_capability(),
+            "mkl": bool(torch.backends.mkl.is_available()),
+            "env": {k: os.environ.get(k) for k in NUMERIC_ENV}}
+
+
 def environment(pool: Pool) -> dict:
     """What a benchmark call ran on, beside the code: the Python version, the versions of
-    :data:`RECORDED_PACKAGES` (None where not installed), the pool's fingerprint (its clips'
-    metadata) and :func:`tables_digest` (its tables' bytes)."""
+    :data:`RECORDED_PACKAGES` (None where not installed), the CPU (:func:`cpu_record`), the pool's
+    fingerprint (its clips' metadata) and :func:`tables_digest` (its tables' bytes)."""
     import platform
     from importlib.metadata import PackageNotFoundError, version
 
@@ -88,7 +112,7 @@ def environment(pool: Pool) -> dict:
         except PackageNotFoundError:
             return None
     return {"python": platform.python_version(), "packages": {n: _version(n) for n in RECORDED_PACKAGES},
-            "pool_fingerprint": pool.fingerprint, "pool_tables_sha256": tables_digest(pool)}
+            "cpu": cpu_record(), "pool_fingerprint": pool.fingerprint, "pool_tables_sha256": tables_digest(pool)}
 
 
 @dataclass(frozen=True)

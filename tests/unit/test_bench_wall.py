@@ -8,7 +8,7 @@ import os
 import pytest
 import torch
 
-from curation.benchmark import RECORDED_PACKAGES, Benchmark, Preset, sample_pool, tables_digest
+from curation.benchmark import NUMERIC_ENV, RECORDED_PACKAGES, Benchmark, Preset, sample_pool, tables_digest
 from model.reference import EgoMLP
 
 PRESET = Preset(budgets=(0.34,), seeds=(0,), planner="ego-mlp", planner_params={"epochs": 2},
@@ -43,7 +43,9 @@ def test_tables_digest_follows_the_tables_bytes(dataset, tmp_path):
     assert tables_digest(load_pool(str(copy), version, progress=False)) != before
 
 
-def test_a_failed_call_keeps_the_wall_time_of_its_finished_tasks(pool, tmp_path):
+def test_a_failed_call_keeps_the_wall_time_of_its_finished_tasks(pool, tmp_path, monkeypatch):
+    monkeypatch.setenv("MKL_CBWR", "AVX2")          # recorded as set (read by MKL when it loads, not now)
+    monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)
     out = str(tmp_path / "bench")
     with pytest.raises(RuntimeError, match="stopped"):  # the loop task finishes, the 100 % task fails
         Benchmark(pool, out, PRESET, lambda: _FailsOnSecondFit(epochs=2), progress=False, log=lambda *_: None).run()
@@ -56,6 +58,11 @@ def test_a_failed_call_keeps_the_wall_time_of_its_finished_tasks(pool, tmp_path)
     assert env["pool_fingerprint"] == ran_on.fingerprint and env["packages"]["torch"] == torch.__version__
     assert set(env["packages"]) == set(RECORDED_PACKAGES) and env["python"].count(".") == 2
     assert env["pool_tables_sha256"] == tables_digest(pool) and len(env["pool_tables_sha256"]) == 64
+    cpu = env["cpu"]  # and the kernels torch's arithmetic ran on
+    assert cpu["torch_capability"] == torch.backends.cpu.get_cpu_capability() and isinstance(cpu["mkl"], bool)
+    assert set(cpu["env"]) == set(NUMERIC_ENV) and cpu["env"]["MKL_CBWR"] == "AVX2"
+    assert cpu["env"]["ONEDNN_MAX_CPU_ISA"] is None
+    assert cpu["model"] is None or (isinstance(cpu["model"], str) and cpu["model"])
     # the resume is a second call; the total is the sum of both
     Benchmark(pool, out, PRESET, lambda: EgoMLP(epochs=2), progress=False, log=lambda *_: None).run()
     extra = json.load(open(os.path.join(out, "extra.json")))
