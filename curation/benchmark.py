@@ -58,6 +58,7 @@ RECORDED_PACKAGES = ("activead", "torch", "numpy", "pandas", "pyarrow", "scipy",
 #: and seed, the ego-status MLP trains to another val L2 under another MKL code path
 #: (bench/results/2026-12-25/numeric-env), so a call records them beside the CPU.
 NUMERIC_ENV = ("MKL_CBWR", "MKL_ENABLE_INSTRUCTIONS", "ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA")
+CPUINFO = "/proc/cpuinfo"   # where Linux names the CPU (cpu_record)
 
 
 def tables_digest(pool: Pool) -> str | None:
@@ -80,23 +81,35 @@ def tables_digest(pool: Pool) -> str | None:
 
 
 def cpu_record() -> dict:
-    """The CPU and the kernels torch picks on it: ``model`` (/proc/cpuinfo's first "model name", else
-    :func:`platform.processor`, None if neither says), ``torch_capability`` (the ISA torch's own
-    kernels dispatch to, e.g. "AVX512"), ``mkl`` (whether torch has MKL) and ``env``, the
-    :data:`NUMERIC_ENV` variables as set (None where unset)."""
+    """The CPU and the kernels torch picks on it, in this process: ``model`` (:data:`CPUINFO`'s first
+    "model name"; else :func:`platform.processor`, which names an architecture, not a model; None if
+    neither says: aarch64 Linux has no such line), ``torch_capability`` (the ISA torch's own kernels
+    dispatch to, e.g. "AVX512"), ``mkl`` (whether torch has MKL) and ``env``, the variables of
+    :data:`~curation.engine.ray_bench.THREAD_ENV` (the tasks' threads, which change the order of a
+    reduction) and :data:`NUMERIC_ENV` as set (None where unset). A field that cannot be read is
+    None: this is a record, never a reason for a call to fail."""
     import platform
 
     import torch
-    model = None
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
-            model = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), None)
-    except OSError:
-        pass
-    return {"model": model or platform.processor() or None,
-            "torch_capability": torch.backends.cpu.get_cpu_capability(),
-            "mkl": bool(torch.backends.mkl.is_available()),
-            "env": {k: os.environ.get(k) for k in NUMERIC_ENV}}
+
+    from curation.engine.ray_bench import THREAD_ENV
+
+    def _read(fn):
+        try:
+            return fn()
+        except Exception:
+            return None
+
+    def _model():
+        with open(CPUINFO, encoding="utf-8", errors="replace") as f:
+            for ln in f:
+                if ln.startswith("model name"):
+                    return ln.partition(":")[2].strip() or None
+        return None
+    return {"model": _read(_model) or _read(platform.processor) or None,
+            "torch_capability": _read(torch.backends.cpu.get_cpu_capability),
+            "mkl": _read(lambda: bool(torch.backends.mkl.is_available())),
+            "env": {k: os.environ.get(k) for k in THREAD_ENV + NUMERIC_ENV}}
 
 
 def environment(pool: Pool) -> dict:

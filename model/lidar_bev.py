@@ -10,7 +10,8 @@ given to ``fit`` that shares a split with the labeled ones: a recorded ego traje
 annotation, so only the perception losses are limited to the labeled clips (DESIGN.md §5). With
 ``ego_prior=True`` the plan head's ego branch is first fitted as the ego-status MLP and frozen
 (:func:`fit_ego_prior`; ``lidar-bev-prior``). With ``map_plan=True`` the plan head also reads the
-map's drivable area along the path ahead (:func:`curation.pool.maps.road_strip`; ``map-bev``). AdamW, cosine schedule over max(epochs × batches, min_steps) optimiser steps, lr 2e-3,
+map's drivable area along the path ahead (:func:`curation.pool.maps.road_strip`; ``map-bev``; with
+both, ``map-bev-prior``). AdamW, cosine schedule over max(epochs × batches, min_steps) optimiser steps, lr 2e-3,
 weight decay 0.01. ``device`` auto | cpu | cuda (auto: CUDA when present); checkpoints hold CPU
 tensors and no device.
 """

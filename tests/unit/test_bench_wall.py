@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from curation.benchmark import NUMERIC_ENV, RECORDED_PACKAGES, Benchmark, Preset, sample_pool, tables_digest
+from curation.engine.ray_bench import THREAD_ENV
 from model.reference import EgoMLP
 
 PRESET = Preset(budgets=(0.34,), seeds=(0,), planner="ego-mlp", planner_params={"epochs": 2},
@@ -45,6 +46,7 @@ def test_tables_digest_follows_the_tables_bytes(dataset, tmp_path):
 
 def test_a_failed_call_keeps_the_wall_time_of_its_finished_tasks(pool, tmp_path, monkeypatch):
     monkeypatch.setenv("MKL_CBWR", "AVX2")          # recorded as set (read by MKL when it loads, not now)
+    monkeypatch.setenv("ACTIVEAD_TORCH_THREADS", "1")
     monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)
     out = str(tmp_path / "bench")
     with pytest.raises(RuntimeError, match="stopped"):  # the loop task finishes, the 100 % task fails
@@ -60,9 +62,9 @@ def test_a_failed_call_keeps_the_wall_time_of_its_finished_tasks(pool, tmp_path,
     assert env["pool_tables_sha256"] == tables_digest(pool) and len(env["pool_tables_sha256"]) == 64
     cpu = env["cpu"]  # and the kernels torch's arithmetic ran on
     assert cpu["torch_capability"] == torch.backends.cpu.get_cpu_capability() and isinstance(cpu["mkl"], bool)
-    assert set(cpu["env"]) == set(NUMERIC_ENV) and cpu["env"]["MKL_CBWR"] == "AVX2"
+    assert set(cpu["env"]) == set(THREAD_ENV + NUMERIC_ENV) and cpu["env"]["MKL_CBWR"] == "AVX2"
+    assert cpu["env"]["ACTIVEAD_TORCH_THREADS"] == "1"
     assert cpu["env"]["ONEDNN_MAX_CPU_ISA"] is None
-    assert cpu["model"] is None or (isinstance(cpu["model"], str) and cpu["model"])
     # the resume is a second call; the total is the sum of both
     Benchmark(pool, out, PRESET, lambda: EgoMLP(epochs=2), progress=False, log=lambda *_: None).run()
     extra = json.load(open(os.path.join(out, "extra.json")))
@@ -82,3 +84,41 @@ def test_a_call_that_fails_before_any_task_finishes_is_recorded(pool, tmp_path):
         Benchmark(pool, out, PRESET, lambda: _FailsAtOnce(epochs=2), progress=False, log=lambda *_: None).run()
     extra = json.load(open(os.path.join(out, "extra.json")))
     assert "task_s" not in extra and len(extra["calls"]) == 1 and extra["wall_s"] == extra["calls"][0]["wall_s"] >= 0
+
+
+@pytest.mark.parametrize("cpuinfo, processor, model", [
+    (b"processor\t: 0\nmodel name\t: AMD EPYC 7B13\nflags\t: avx2\n", "x86_64", "AMD EPYC 7B13"),
+    (b"processor\t: 0\nmodel name\t: \xffCPU\n", "", "\ufffdCPU"),       # not UTF-8: replaced, kept
+    (b"processor\t: 0\nBogoMIPS\t: 50.00\n", "aarch64", "aarch64"),       # no model name (aarch64 Linux)
+    (b"processor\t: 0\nBogoMIPS\t: 50.00\n", "", None),
+    (b"model name without a colon\n", "", None),
+    (None, "x86_64", "x86_64"),                                           # no such file
+    (None, "", None),
+])
+def test_cpu_record_names_the_cpu_or_says_none(tmp_path, monkeypatch, cpuinfo, processor, model):
+    import platform
+
+    import curation.benchmark as bm
+    path = tmp_path / "cpuinfo"
+    if cpuinfo is not None:
+        path.write_bytes(cpuinfo)
+    monkeypatch.setattr(bm, "CPUINFO", str(path))
+    monkeypatch.setattr(platform, "processor", lambda: processor)
+    assert bm.cpu_record()["model"] == model
+
+
+def test_cpu_record_never_fails_a_call(monkeypatch, tmp_path):
+    """A field that cannot be read is None; the record is made all the same."""
+    import platform
+
+    import curation.benchmark as bm
+
+    def boom():
+        raise RuntimeError("no capability here")
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", boom)
+    monkeypatch.setattr(torch.backends.mkl, "is_available", boom)
+    monkeypatch.setattr(platform, "processor", boom)
+    monkeypatch.setattr(bm, "CPUINFO", str(tmp_path))          # a folder: open() raises
+    rec = bm.cpu_record()
+    assert rec["model"] is None and rec["torch_capability"] is None and rec["mkl"] is None
+    assert set(rec["env"]) == set(THREAD_ENV + NUMERIC_ENV)
