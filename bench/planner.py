@@ -23,8 +23,12 @@ or again after an interruption). ``--curve-*`` trains agent-bev for exactly N op
 the measurement behind agent-bev's ``min_steps`` floor. ``--history-step S`` gives the learned
 planners ``history_step_s = S`` (their BEV's history planes from the sweeps between key frames, on a
 pool that has them: ``pool build-sim --sweeps``); rows record it and are keyed by it. ``--save-dir``
-writes each trained planner's checkpoint (for ``bench/velocity.py``). Prints each training's time
-and inference frames/s, and at the end the table.
+writes each trained planner's checkpoint (for ``bench/velocity.py``). Each call that writes a row
+or a curve point appends ``{"started", "environment"}`` to the JSON's "calls" (the environment of
+``curation.benchmark.environment``: packages, CPU, the pool's digests; the same code, pool and
+seed train to other numbers on another CPU's kernels, bench/results/2026-12-25/numeric-env) and
+tags its rows and curve points with that call's index, "call". Prints each training's time and
+inference frames/s, and at the end the table.
 """
 
 from __future__ import annotations
@@ -83,14 +87,24 @@ def read_results(path: str, missing_ok: bool = True) -> dict:
     """The results JSON ({"rows": [...], "curve": [...]}); a missing file is empty when ``missing_ok``
     (a run starts it), else, like a malformed one, a one-line error naming it."""
     if missing_ok and not os.path.exists(path):
-        return {"rows": [], "curve": []}
+        return {"rows": [], "curve": [], "calls": []}
     from curation.pool.jsontable import load_json
 
     data = load_json(path, "results file")
     if not isinstance(data, dict) or not isinstance(data.get("rows"), list):
         raise ActiveADError(f"{path}: field 'rows' is not a list")
-    data.setdefault("curve", [])
+    if not isinstance(data.setdefault("curve", []), list):
+        raise ActiveADError(f"{path}: field 'curve' is not a list")
+    if not isinstance(data.setdefault("calls", []), list):
+        raise ActiveADError(f"{path}: field 'calls' is not a list")
     return data
+
+
+def start_call(data: dict, pool) -> int:
+    """Append this call's ``curation.benchmark.call_record`` to ``data["calls"]``; its index."""
+    from curation.benchmark import call_record
+    data.setdefault("calls", []).append(call_record(pool))
+    return len(data["calls"]) - 1
 
 
 def write_results(path: str, data: dict) -> None:
@@ -253,6 +267,13 @@ def main() -> None:
         + f"; torch {torch.__version__}, {set_threads()} thread(s)", flush=True)
     data = read_results(args.out)
     have = {row_key(r) for r in data["rows"]}
+    call = None                                    # this call's index in data["calls"], once it writes
+
+    def tag(items: list[dict]) -> list[dict]:
+        nonlocal call
+        if call is None:
+            call = start_call(data, pool)
+        return [{**x, "call": call} for x in items]
 
     for budget in budgets:
         for name in parse_list(args.planners):
@@ -264,6 +285,7 @@ def main() -> None:
                 if all((reg, labels, free, budget, seed, s, step) in have for s in splits):
                     continue
                 rows, fitted = run_one(pool, name, budget, seed, splits, args)
+                rows = tag(rows)
                 if args.save_dir and hasattr(fitted, "save"):
                     os.makedirs(args.save_dir, exist_ok=True)
                     fitted.save(os.path.join(args.save_dir, f"{name}-b{budget:g}-s{seed}"
@@ -285,9 +307,9 @@ def main() -> None:
             rows, fitted = run_one(pool, args.curve_planner, budget, 0, ["val"], args,
                                    extra={"epochs": 1, "min_steps": n})
             r = rows[0]
-            data["curve"].append({"planner": args.curve_planner, "budget": budget, "seed": 0, "steps": r["steps"],
-                                  "eval_split": "val", "L2_avg": r["L2_avg"], "col_avg": r["col_avg"],
-                                  "train_s": r["train_s"]})
+            data["curve"] += tag([{"planner": args.curve_planner, "budget": budget, "seed": 0, "steps": r["steps"],
+                                   "eval_split": "val", "L2_avg": r["L2_avg"], "col_avg": r["col_avg"],
+                                   "train_s": r["train_s"]}])
             write_results(args.out, data)
             print(f"curve {args.curve_planner} budget {budget:g}: {r['steps']} steps in {r['train_s']:.1f} s -> "
                   f"val L2 avg {r['L2_avg']:.3f} m, col avg {r['col_avg']:.3f} %", flush=True)

@@ -128,6 +128,14 @@ def environment(pool: Pool) -> dict:
             "cpu": cpu_record(), "pool_fingerprint": pool.fingerprint, "pool_tables_sha256": tables_digest(pool)}
 
 
+def call_record(pool: Pool) -> dict:
+    """One call's ``{"started": UTC ISO time to the second, "environment": :func:`environment`}``, what
+    ``activead bench`` and ``bench/planner.py`` append to their results' "calls"."""
+    import datetime
+    return {"started": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+            "environment": environment(pool)}
+
+
 @dataclass(frozen=True)
 class Preset:
     budgets: tuple[float, ...]
@@ -431,9 +439,7 @@ class Benchmark:
         "environment": :func:`environment`}); ``_tick`` brings it and the total ``extra["wall_s"]`` up
         to date at every finished task and when the call ends, also by an error or Ctrl-C (SIGKILL
         leaves the time up to the last finished task)."""
-        import datetime
-        started = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
-        self._call = {"started": started, "wall_s": 0.0, "environment": environment(self.pool)}
+        self._call = {**call_record(self.pool), "wall_s": 0.0}
         self._clock = (time.perf_counter(), float(self.extra.get("wall_s", 0.0)))
         self.extra.setdefault("calls", []).append(self._call)
 
