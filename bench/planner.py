@@ -84,8 +84,8 @@ def parse_budgets(text: str, flag: str = "--budgets") -> list[float]:
 
 
 def read_results(path: str, missing_ok: bool = True) -> dict:
-    """The results JSON ({"rows": [...], "curve": [...]}); a missing file is empty when ``missing_ok``
-    (a run starts it), else, like a malformed one, a one-line error naming it."""
+    """The results JSON ({"rows": [...], "curve": [...], "calls": [...]}); a missing file is empty when
+    ``missing_ok`` (a run starts it), else, like a malformed one, a one-line error naming it."""
     if missing_ok and not os.path.exists(path):
         return {"rows": [], "curve": [], "calls": []}
     from curation.pool.jsontable import load_json
