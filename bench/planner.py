@@ -93,17 +93,16 @@ def read_results(path: str, missing_ok: bool = True) -> dict:
     data = load_json(path, "results file")
     if not isinstance(data, dict) or not isinstance(data.get("rows"), list):
         raise ActiveADError(f"{path}: field 'rows' is not a list")
-    if not isinstance(data.setdefault("curve", []), list):
-        raise ActiveADError(f"{path}: field 'curve' is not a list")
-    if not isinstance(data.setdefault("calls", []), list):
-        raise ActiveADError(f"{path}: field 'calls' is not a list")
+    for field in ("curve", "calls"):                 # optional: absent from older files
+        if not isinstance(data.setdefault(field, []), list):
+            raise ActiveADError(f"{path}: field '{field}' is not a list")
     return data
 
 
 def start_call(data: dict, pool) -> int:
     """Append this call's ``curation.benchmark.call_record`` to ``data["calls"]``; its index."""
     from curation.benchmark import call_record
-    data.setdefault("calls", []).append(call_record(pool))
+    data["calls"].append(call_record(pool))
     return len(data["calls"]) - 1
 
 

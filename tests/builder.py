@@ -255,6 +255,17 @@ def build_dataset(dataroot: str, version: str = VERSION, lidar: bool = True, see
     return truth
 
 
+def bench_script(name: str):
+    """``bench/<name>.py`` loaded as a module (the bench scripts are not a package), for tests of
+    their functions."""
+    import importlib.util
+    from pathlib import Path
+    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[1] / "bench" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def clip_of(pool, scene_name: str) -> str:
     """The clip id (scene token) of a scene by name."""
     return pool.clips.index[pool.clips["scene_name"] == scene_name][0]

@@ -1,7 +1,5 @@
 """bench/label_efficiency.py: the random-equivalent budget, by hand and by property."""
 
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -10,17 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from curation.errors import ActiveADError
+from tests.builder import bench_script
 
-
-def _mod():
-    spec = importlib.util.spec_from_file_location("label_efficiency",
-                                                  Path(__file__).parents[2] / "bench" / "label_efficiency.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-LE = _mod()
+LE = bench_script("label_efficiency")
 
 
 def test_non_increasing_pools_violators_by_hand():

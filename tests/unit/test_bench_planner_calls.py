@@ -38,12 +38,9 @@ def test_each_call_that_writes_records_its_environment_and_tags_its_rows(tmp_pat
 
 @pytest.mark.parametrize("field, value", [("calls", 3), ("calls", {"a": 1}), ("curve", "x"), ("rows", None)])
 def test_a_malformed_results_file_is_one_line_naming_it(tmp_path, field, value):
-    import importlib.util
-
     from curation.errors import ActiveADError
-    spec = importlib.util.spec_from_file_location("bench_planner", ROOT / "bench" / "planner.py")
-    P = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(P)
+    from tests.builder import bench_script
+    P = bench_script("planner")
     out = tmp_path / "p.json"
     out.write_text(json.dumps({"rows": [], "curve": [], field: value}))
     with pytest.raises(ActiveADError, match=f"field '{field}' is not a list") as e:

@@ -1,6 +1,5 @@
 """bench/inference.py and bench/velocity.py run end to end on a saved motion-bev checkpoint."""
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -8,13 +7,7 @@ import pytest
 
 from curation.oracle import Oracle
 from curation.planner import get_planner
-
-
-def _script(name):
-    spec = importlib.util.spec_from_file_location(name, Path(__file__).parents[2] / "bench" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from tests.builder import bench_script
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +21,7 @@ def checkpoint(pool, tmp_path_factory):
 def test_inference_prints_and_writes_each_warm_run(checkpoint, pool, dataset, tmp_path, capsys):
     root, version, _ = dataset
     out = tmp_path / "inf.json"
-    assert _script("inference").main(["--checkpoints", checkpoint, "--splits", "val", "--repeats", "2",
+    assert bench_script("inference").main(["--checkpoints", checkpoint, "--splits", "val", "--repeats", "2",
                                       "--dataroot", root, "--version", version, "--out", str(out)]) == 0
     (row,) = json.loads(out.read_text())["rows"]
     val = pool.split("val")
@@ -40,13 +33,13 @@ def test_inference_prints_and_writes_each_warm_run(checkpoint, pool, dataset, tm
 
 def test_inference_rejects_no_repeats(checkpoint):
     with pytest.raises(SystemExit):
-        _script("inference").main(["--checkpoints", checkpoint, "--repeats", "0"])
+        bench_script("inference").main(["--checkpoints", checkpoint, "--repeats", "0"])
 
 
 def test_velocity_reports_the_head_beside_the_still_baseline(checkpoint, dataset, tmp_path):
     root, version, _ = dataset
     out = tmp_path / "vel.json"
-    _script("velocity").main(["--checkpoint", checkpoint, "--split", "val", "--score", "0.0", "--match", "100",
+    bench_script("velocity").main(["--checkpoint", checkpoint, "--split", "val", "--score", "0.0", "--match", "100",
                               "--dataroot", root, "--version", version, "--out", str(out)])
     res = json.loads(out.read_text())
     assert res["agents"] > 0 and {"still", "mode", "head"} <= set(res)

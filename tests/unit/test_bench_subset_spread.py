@@ -1,6 +1,5 @@
 """bench/subset_spread.py: the split of a round's spread into the subset's and the training's part."""
 
-import importlib.util
 import sys
 from pathlib import Path
 
@@ -8,15 +7,12 @@ import numpy as np
 import pytest
 
 from curation.errors import ActiveADError
+from tests.builder import bench_script
 
 
 def _mod():
-    path = Path(__file__).parents[2] / "bench" / "subset_spread.py"
-    sys.path.insert(0, str(path.parent))
-    spec = importlib.util.spec_from_file_location("subset_spread", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    sys.path.insert(0, str(Path(__file__).parents[2] / "bench"))    # it imports a sibling script
+    return bench_script("subset_spread")
 
 
 def _rows(x_val, x_test, budget=0.3):

@@ -140,11 +140,8 @@ def test_a_bad_history_step_is_one_line(bad):
 
 
 def test_bench_planner_keys_its_rows_by_the_history_step():
-    import importlib.util
-    from pathlib import Path
-    spec = importlib.util.spec_from_file_location("bench_planner", Path(__file__).parents[2] / "bench" / "planner.py")
-    P = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(P)
+    from tests.builder import bench_script
+    P = bench_script("planner")
     row = {"planner": "motion-bev", "labels": True, "budget": 1.0, "seed": 0, "eval_split": "val"}
     assert P.row_key(row) == P.row_key({**row, "history_step_s": 0.0})          # rows from before the option
     assert P.row_key(row) != P.row_key({**row, "history_step_s": 0.1})

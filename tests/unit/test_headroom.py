@@ -1,16 +1,13 @@
 """bench/headroom.py's feature kernels: the nearest agents first, the columns each row may see."""
 
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from curation.oracle import Oracle
+from tests.builder import bench_script
 
-_spec = importlib.util.spec_from_file_location("headroom", Path(__file__).parents[2] / "bench" / "headroom.py")
-H = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(H)
+H = bench_script("headroom")
 
 
 def test_agent_features_nearest_first_with_velocity(pool):
