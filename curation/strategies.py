@@ -372,8 +372,9 @@ class PlusParams(ActiveADParams):
     bins: bool = param(True, "Spread each leaf's picks over speed bins.")
     pick: str = param("score", "Inside a bin: the best score, the bin's centre clip, the most typical clip, "
                                "or the best score among the more typical half; with bins off: the top scores, "
-                               "farthest-first among a few times the quota of top scores (kcenter), or a draw "
-                               "∝ score (sample).",
+                               "farthest-first among a few times the quota of top scores (kcenter), a draw "
+                               "∝ score (sample), or kernel herding towards the leaf's mix on the embeddings, "
+                               "among all (herding) or a few times the quota of top scores (herding-top).",
                       choices=PICKS)
     de: str = param("total", "DE as it is, its reducible part (minus the DE of an out-of-fold ego-status MLP "
                              "fitted on the pool's recorded trajectories), or the disagreement of an ensemble of "
@@ -416,6 +417,13 @@ register(Strategy("plus-reducible-kcenter", variant(PlusParams, de="reducible", 
                                                     pick="kcenter"), _PLUS, _ego_diversity_init,
                   needs=("outputs", "embedding"),
                   help="Variant of plus-reducible: farthest-first on the embeddings among each leaf's best reducible DEs."))
+register(Strategy("plus-herding", variant(PlusParams, bins=False, pick="herding"), _PLUS, _ego_diversity_init,
+                  needs=("outputs", "embedding"),
+                  help="Variant of activead-plus: kernel herding on the embeddings towards each leaf's mix, no criteria."))
+register(Strategy("plus-reducible-herding", variant(PlusParams, de="reducible", use=("DE",), bins=False,
+                                                    pick="herding-top"), _PLUS, _ego_diversity_init,
+                  needs=("outputs", "embedding"),
+                  help="Variant of plus-reducible: kernel herding towards each leaf's mix among its best reducible DEs."))
 
 
 #: ``activead curate``'s strategy when none is given, and why: chosen on val by

@@ -32,6 +32,14 @@ planner's clip embeddings among the leaf's top :data:`KCENTER_TOP` × q scores, 
 as the existing centres (Zhdanov 2019; Sener & Savarese 2018); ``pick="sample"`` (:func:`power_sample`)
 draws q clips with probability ∝ score (Kirsch et al. 2023), seeded.
 
+Two more batch rules aim at the leaf's mix rather than at its spread (``bins=False``): k-center
+covers a leaf's outskirts, which at a low budget are its rarest clips, while a test split is drawn
+from its bulk. ``pick="herding"`` (:func:`herding_picks`) grows the leaf's labeled set by kernel herding
+on the planner's clip embeddings (Chen, Welling & Smola, UAI 2010): each pick brings the labeled set's
+kernel mean closest to the whole leaf's (greedy MMD minimisation), so q picks match the leaf's
+distribution better than q random draws do; it reads no criterion. ``pick="herding-top"`` does the
+same among the leaf's top :data:`KCENTER_TOP` × q scores, the target still the whole leaf.
+
 ``de="epistemic"`` replaces DE by the disagreement of an ensemble (query by committee on the plan;
 Seung et al. 1992, Lakshminarayanan et al. 2017): :data:`ENSEMBLE_MEMBERS` ego-status MLPs, each
 fitted on its own 80 % of the labeled clips' recorded ego trajectories, plan every candidate frame;
@@ -61,8 +69,9 @@ from curation.select.selection import Selection, candidate_mask, resolve_budget
 
 QUOTAS = ("deficit", "proportional")
 NORMALISE = ("leaf", "pool")
-PICKS = ("score", "centre", "typical", "typical-score", "kcenter", "sample")
-UNBINNED_PICKS = ("kcenter", "sample")  # batch rules over a whole leaf: they need bins=False
+PICKS = ("score", "centre", "typical", "typical-score", "kcenter", "sample", "herding", "herding-top")
+UNBINNED_PICKS = ("kcenter", "sample", "herding", "herding-top")  # batch rules over a whole leaf: bins=False
+CENTRED_PICKS = ("kcenter", "herding", "herding-top")  # they read the leaf's labeled clips' embeddings too
 DE_KINDS = ("total", "reducible", "epistemic")
 TYPICALITY_K = 20  # neighbours of the typicality density (TypiClust's choice)
 REFERENCE_PLANNER = "ego-mlp"  # the reference of de="reducible": no LiDAR, no labels, seconds to fit
@@ -71,6 +80,8 @@ ENSEMBLE_MEMBERS = 5   # de="epistemic": ego-status MLPs, each fitted on a share
 ENSEMBLE_SHARE = 0.8
 KCENTER_TOP = 3        # pick="kcenter": farthest-first among a leaf's top KCENTER_TOP × q by score (our choice)
 SAMPLE_POWER = 1.0     # pick="sample": P(clip) ∝ score ** SAMPLE_POWER (power acquisition, β = 1)
+HERDING_MEDIAN_ROWS = 2048  # pick="herding": the bandwidth's median distance over at most this many rows
+HERDING_CHUNK = 1024        # rows of the kernel computed at once (never more than HERDING_CHUNK × N values)
 _REFERENCE_CACHE: dict = {}    # _reference_key(pool, folds) -> (reference outputs, DE of every clip)
 
 
@@ -168,6 +179,27 @@ def bin_picks(speed: np.ndarray, score: np.ndarray, tiebreak: np.ndarray, q: int
     return out
 
 
+def _leaf_batch(fn: str, emb, centres, score, tiebreak, q: int, top: int | None, dtype):
+    """The checked inputs of a batch rule over one leaf (:func:`diverse_top`, :func:`herding_picks`):
+    emb (m, D) and centres (c, D) as ``dtype`` (an empty centres becomes (0, D)), and the candidate rows,
+    the min(m, top·q) best scores (all m when top is None), best first, ties by tiebreak. A shape or
+    quota that does not fit is a SelectionError naming ``fn``."""
+    emb = np.asarray(emb, dtype=dtype)
+    m = len(score)
+    if emb.ndim != 2 or emb.shape[0] != m or np.shape(tiebreak) != (m,):
+        raise SelectionError(f"{fn}: emb {emb.shape}, score ({m},) and tiebreak {np.shape(tiebreak)} "
+                             "must have the same rows")
+    if not 0 <= q <= m:
+        raise SelectionError(f"{fn}: quota {q} outside [0, {m}]")
+    centres = np.asarray(centres, dtype=dtype)
+    if centres.size == 0:
+        centres = centres.reshape(0, emb.shape[1])
+    elif centres.ndim != 2 or centres.shape[1] != emb.shape[1]:
+        raise SelectionError(f"{fn}: centres {centres.shape} must be (c, {emb.shape[1]})")
+    best = np.lexsort((np.asarray(tiebreak).astype(str), -np.asarray(score, dtype=np.float64)))
+    return emb, centres, best if top is None else best[: min(m, top * q)]
+
+
 def diverse_top(emb: np.ndarray, centres: np.ndarray, score: np.ndarray, tiebreak: np.ndarray, q: int,
                 top: int = KCENTER_TOP) -> np.ndarray:
     """q rows of one leaf: a diverse batch among its best scores (after Zhdanov 2019, "Diverse mini-batch
@@ -179,24 +211,11 @@ def diverse_top(emb: np.ndarray, centres: np.ndarray, score: np.ndarray, tiebrea
     emb: (m, D) float, the leaf's candidate clip embeddings; centres: (c, D), the leaf's clips already
     labeled (c may be 0); score: (m,) float; tiebreak: (m,) str keys; top ≥ 1. Returns (q,) row indices
     in selection order."""
-    emb = np.asarray(emb, dtype=np.float32)
-    m = len(score)
-    if emb.ndim != 2 or emb.shape[0] != m or np.shape(tiebreak) != (m,):
-        raise SelectionError(f"diverse_top: emb {emb.shape}, score ({m},) and tiebreak {np.shape(tiebreak)} "
-                             "must have the same rows")
-    if not 0 <= q <= m:
-        raise SelectionError(f"diverse_top: quota {q} outside [0, {m}]")
     if int(top) < 1:
         raise SelectionError(f"diverse_top: top must be >= 1, got {top}")
-    centres = np.asarray(centres, dtype=np.float32)
-    if centres.size == 0:
-        centres = centres.reshape(0, emb.shape[1])
-    elif centres.ndim != 2 or centres.shape[1] != emb.shape[1]:
-        raise SelectionError(f"diverse_top: centres {centres.shape} must be (c, {emb.shape[1]})")
+    emb, centres, best = _leaf_batch("diverse_top", emb, centres, score, tiebreak, q, int(top), np.float32)
     if q == 0:
         return np.zeros(0, dtype=np.int64)
-    best = np.lexsort((np.asarray(tiebreak).astype(str), -np.asarray(score, dtype=np.float64)))
-    best = best[: min(m, int(top) * q)]
     first = np.zeros(0, dtype=np.int64)
     if len(centres) == 0:  # no labeled clip in the leaf: start from its best score
         first, centres, best = best[:1], emb[best[:1]], best[1:]
@@ -205,6 +224,67 @@ def diverse_top(emb: np.ndarray, centres: np.ndarray, score: np.ndarray, tiebrea
     mask[: len(centres)] = True
     got = k_center_greedy(stack, mask, q - len(first)) - len(centres)
     return np.concatenate([first, best[got]]).astype(np.int64)
+
+
+def _herding_bandwidth(x: np.ndarray) -> float:
+    """h of the Gaussian kernel exp(−‖a − b‖² / h): the median squared distance between distinct rows
+    of x (N, D) float64, over at most :data:`HERDING_MEDIAN_ROWS` evenly spaced rows; 1.0 when that
+    median is 0 (or N < 2)."""
+    n = len(x)
+    if n < 2:
+        return 1.0
+    sub = x[np.unique(np.linspace(0, n - 1, min(n, HERDING_MEDIAN_ROWS)).round().astype(np.int64))]
+    sq = (sub * sub).sum(1)
+    d2 = np.maximum(sq[:, None] + sq[None, :] - 2.0 * sub @ sub.T, 0.0)
+    h = float(np.median(d2[np.triu_indices(len(sub), 1)]))
+    return h if h > 0 and np.isfinite(h) else 1.0
+
+
+def herding_picks(emb: np.ndarray, centres: np.ndarray, score: np.ndarray, tiebreak: np.ndarray, q: int,
+                  top: int | None = None) -> np.ndarray:
+    """q rows of one leaf by kernel herding (Chen, Welling & Smola, UAI 2010): the chosen set S, the
+    leaf's labeled ``centres`` and the picks so far, grows one row at a time so that its kernel mean
+    comes closest to the whole leaf's (greedy MMD minimisation with a constant k(x, x)). Each step takes
+    the candidate x of largest μ(x) − Σ_{s∈S} k(x, s) / (|S| + 1), μ(x) the mean of k(x, ·) over the
+    leaf's rows (candidates and centres), k(a, b) = exp(−‖a − b‖² / h), h by :func:`_herding_bandwidth`
+    over the leaf's rows. With ``top`` only the min(m, top·q) best scores are candidates (the target is
+    still the whole leaf); None: all m. Ties go to the better score, then the smaller tiebreak.
+
+    emb: (m, D) float, the leaf's candidate clip embeddings; centres: (c, D), its labeled clips (c may
+    be 0); score: (m,) float; tiebreak: (m,) str keys; top ≥ 1 or None. Memory O((m + c)·D) beside one
+    chunk of the kernel. Returns (q,) row indices in selection order."""
+    if top is not None and int(top) < 1:
+        raise SelectionError(f"herding_picks: top must be >= 1 or None, got {top}")
+    emb, centres, order = _leaf_batch("herding_picks", emb, centres, score, tiebreak, q,
+                                      None if top is None else int(top), np.float64)
+    if q == 0:
+        return np.zeros(0, dtype=np.int64)
+    m = len(emb)
+    leaf = np.concatenate([emb, centres])
+    h = _herding_bandwidth(leaf)
+    cand = emb[order]
+    csq, lsq = (cand * cand).sum(1), (leaf * leaf).sum(1)
+
+    def kernel_sum(rows: np.ndarray, rsq: np.ndarray) -> np.ndarray:  # Σ over rows of k(candidate, row)
+        out = np.zeros(len(cand))
+        for a in range(0, len(rows), HERDING_CHUNK):
+            r, s = rows[a:a + HERDING_CHUNK], rsq[a:a + HERDING_CHUNK]
+            d2 = np.maximum(csq[:, None] + s[None, :] - 2.0 * cand @ r.T, 0.0)
+            out += np.exp(-d2 / h).sum(1)
+        return out
+
+    mu = kernel_sum(leaf, lsq) / len(leaf)
+    acc = kernel_sum(centres, lsq[m:])
+    size = len(centres)
+    taken = np.zeros(len(cand), dtype=bool)
+    out = np.empty(q, dtype=np.int64)
+    for t in range(q):
+        gain = np.where(taken, -np.inf, mu - acc / (size + 1))
+        u = int(np.argmax(gain))                     # the first of equal gains: the better score
+        out[t], taken[u] = order[u], True
+        acc += np.exp(-np.maximum(csq + csq[u] - 2.0 * cand @ cand[u], 0.0) / h)
+        size += 1
+    return out
 
 
 def power_sample(score: np.ndarray, tiebreak: np.ndarray, q: int, rng: np.random.Generator,
@@ -413,12 +493,12 @@ def activead_plus_selection(pool, outputs, n: int, labeled=(), alpha: float = 1.
         scores["typicality"] = typ
     ids = np.asarray(cands, dtype=object)
     emb = lab_emb = lab_codes = None
-    if pick == "kcenter":  # the leaf's labeled clips are the existing centres: their embeddings too
+    if pick in CENTRED_PICKS:  # the leaf's labeled clips are the existing centres: their embeddings too
         emb, lab_codes = clip_embeddings(pool, outputs, cands), codes[~keep]
         try:
             lab_emb = clip_embeddings(pool, outputs, [str(c) for c in clips.index[~keep]])
         except OutputsError as e:
-            raise OutputsError(f"activead-plus: pick 'kcenter' reads the embeddings of the labeled clips too "
+            raise OutputsError(f"activead-plus: pick '{pick}' reads the embeddings of the labeled clips too "
                                f"(predict on every clip of the pool): {e}") from None
     n_labeled = int((~keep).sum())
     picked: list[str] = []
@@ -431,6 +511,9 @@ def activead_plus_selection(pool, outputs, n: int, labeled=(), alpha: float = 1.
                             None if typ is None else typ[rows])
         elif pick == "kcenter":
             sel = diverse_top(emb[rows], lab_emb[lab_codes == c], sc[rows], ids[rows].astype(str), int(q[c]))
+        elif pick in ("herding", "herding-top"):
+            sel = herding_picks(emb[rows], lab_emb[lab_codes == c], sc[rows], ids[rows].astype(str), int(q[c]),
+                                KCENTER_TOP if pick == "herding-top" else None)
         elif pick == "sample":  # one stream per (seed, round, leaf): the labeled count tells the round
             rng = np.random.default_rng([int(seed), n_labeled, c])
             sel = power_sample(sc[rows], ids[rows].astype(str), int(q[c]), rng)

@@ -292,12 +292,6 @@ def test_diverse_top_by_hand():
     tie = np.array([[1.0], [9.0], [1.0]])
     assert diverse_top(tie, np.array([[5.0]]), np.array([0.1, 0.5, 0.9]), ids[:3], 1).tolist() == [2]
     assert diverse_top(tie, np.array([[5.0]]), np.array([0.1, 0.9, 0.5]), ids[:3], 1).tolist() == [1]
-    with pytest.raises(SelectionError, match="quota 6 outside"):
-        diverse_top(emb, np.zeros((0, 1)), score, ids, 6)
-    with pytest.raises(SelectionError, match=r"centres \(2, 2\) must be \(c, 1\)"):
-        diverse_top(emb, np.zeros((2, 2)), score, ids, 2)
-    with pytest.raises(SelectionError, match="top must be >= 1"):
-        diverse_top(emb, np.zeros((0, 1)), score, ids, 2, top=0)
 
 
 @settings(max_examples=200, deadline=None)
@@ -386,3 +380,108 @@ def test_kcenter_picks_are_the_kernel_on_each_leaf_with_its_labeled_clips(pool):
             want.append(sorted(ids[rows][got]))
     picked = [sorted(i for i in sel.ids if codes[ids == i][0] == c) for c in np.unique(codes)]
     assert sorted(map(tuple, want)) == sorted(tuple(p) for p in picked if p)
+
+
+# ----------------------------------------------------------------- kernel herding
+def _mmd2(x: np.ndarray, sub: np.ndarray, h: float) -> float:
+    """Squared MMD (biased) between the rows of x and x[sub] under exp(-d² / h)."""
+    def k(a, b):
+        return np.exp(-((a[:, None, :] - b[None, :, :]) ** 2).sum(-1) / h)
+    s = x[sub]
+    return float(k(x, x).mean() + k(s, s).mean() - 2 * k(x, s).mean())
+
+
+def test_herding_by_hand_takes_the_leaf_mix():
+    from curation.select.plus import herding_picks
+    rng = np.random.default_rng(0)
+    # 30 clips near 0 and 10 near 10 (spread 0.05): four picks take 3 : 1, the leaf's 3 : 1 mix
+    emb = np.concatenate([rng.normal(0.0, 0.05, (30, 2)), rng.normal(10.0, 0.05, (10, 2))])
+    ids = np.array([f"c{i:02d}" for i in range(40)])
+    score = np.zeros(40)
+    got = herding_picks(emb, np.zeros((0, 2)), score, ids, 4)
+    assert sorted((got >= 30).tolist()) == [False, False, False, True]
+    # three labeled clips near 0 already: the next pick is near 10
+    assert herding_picks(emb, np.zeros((3, 2)), score, ids, 1)[0] >= 30
+    # with top, only the best scores are candidates: near 10 alone here, whatever the mix asks
+    score[30:] = 1.0
+    assert (herding_picks(emb, np.zeros((0, 2)), score, ids, 2, top=2) >= 30).all()
+    # equal gains go to the better score, then the smaller id
+    same = np.zeros((3, 2))
+    assert herding_picks(same, np.zeros((0, 2)), np.array([0.1, 0.9, 0.5]), ids[:3], 1).tolist() == [1]
+    assert herding_picks(same, np.zeros((0, 2)), np.zeros(3), ids[:3], 3).tolist() == [0, 1, 2]
+    assert herding_picks(emb, np.zeros((0, 2)), score, ids, 0).tolist() == []
+
+
+@pytest.mark.parametrize("name, top_message", [("diverse_top", "top must be >= 1, got 0"),
+                                               ("herding_picks", "top must be >= 1 or None, got 0")])
+def test_leaf_batch_rules_refuse_bad_inputs(name, top_message):
+    import curation.select.plus as plus
+    rule = getattr(plus, name)
+    emb, score, ids = np.zeros((5, 2)), np.zeros(5), np.array([f"c{i}" for i in range(5)])
+    for args, kwargs, message in (((emb, np.zeros((0, 2)), score, ids, 6), {}, "quota 6 outside"),
+                                  ((emb, np.zeros((2, 3)), score, ids, 1), {}, r"centres \(2, 3\) must be \(c, 2\)"),
+                                  ((emb, np.zeros((0, 2)), score, ids, 1), {"top": 0}, top_message),
+                                  ((emb[:4], np.zeros((0, 2)), score, ids, 1), {}, "must have the same rows")):
+        with pytest.raises(SelectionError, match=f"^{name}: .*{message}"):
+            rule(*args, **kwargs)
+
+
+def test_herding_matches_the_leaf_better_than_random_draws():
+    from curation.select.plus import _herding_bandwidth, herding_picks
+    rng = np.random.default_rng(1)
+    x = np.concatenate([rng.normal(0, 1, (150, 3)), rng.normal(4, 0.5, (50, 3))])
+    h = _herding_bandwidth(x)
+    got = herding_picks(x, np.zeros((0, 3)), np.zeros(200), np.array([f"c{i:03d}" for i in range(200)]), 10)
+    draws = [_mmd2(x, rng.choice(200, 10, replace=False), h) for _ in range(200)]
+    assert _mmd2(x, got, h) < np.quantile(draws, 0.05)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(1, 30), st.integers(0, 5), st.sampled_from([None, 1, 2, 4]), st.data())
+def test_herding_picks_distinct_rows_among_the_best_and_repeat(m, n_centres, top, data):
+    from curation.select.plus import herding_picks
+    q = data.draw(st.integers(0, m))
+    rng = np.random.default_rng(data.draw(st.integers(0, 10_000)))
+    emb, centres = rng.normal(size=(m, 3)), rng.normal(size=(n_centres, 3))
+    emb[: m // 2] = emb[0]  # duplicates: a bandwidth from equal rows, equal gains
+    score = rng.random(m).round(1)
+    ids = np.array([f"c{i:02d}" for i in range(m)])
+    got = herding_picks(emb, centres, score, ids, q, top=top)
+    assert len(got) == q == len(set(got.tolist()))
+    assert got.tolist() == herding_picks(emb.copy(), centres.copy(), score.copy(), ids, q, top=top).tolist()
+    if top is not None:
+        allowed = np.lexsort((ids, -score))[: min(m, top * q)]
+        assert set(got.tolist()) <= set(allowed.tolist())
+
+
+def test_herding_picks_on_a_pool(pool):
+    from curation.select.coreset import clip_embeddings
+    from curation.select.plus import _leaf_codes, herding_picks
+    out = random_outputs(pool, 8, embedding=True)
+    lab = list(pool.clips.index[::5])
+    base = activead_plus_selection(pool, out, 15, labeled=lab, bins=False)
+    sel = activead_plus_selection(pool, out, 15, labeled=lab, bins=False, pick="herding")
+    again = activead_plus_selection(pool, out, 15, labeled=lab, bins=False, pick="herding")
+    top = activead_plus_selection(pool, out, 15, labeled=lab, bins=False, pick="herding-top")
+    leaf = pool.clips[["subset", "category"]].apply(tuple, axis=1)
+    for s in (sel, top):  # the same leaf quotas as the top-q batch
+        assert sorted(leaf[s.ids]) == sorted(leaf[base.ids]) and not set(s.ids) & set(lab)
+        assert len(set(s.ids)) == 15
+    assert sel.ids == again.ids and sel.scores.equals(again.scores)
+    codes, _ = _leaf_codes(pool.clips)
+    ids = np.asarray(pool.clips.index, dtype=object)
+    is_lab = np.isin(ids, lab)
+    emb = clip_embeddings(pool, out, list(ids))
+    score = sel.scores["score"].reindex(ids).to_numpy()
+    for c in np.unique(codes):  # each leaf's picks are the kernel's, its labeled clips the centres
+        rows = np.flatnonzero((codes == c) & ~is_lab)
+        mine = [i for i in sel.ids if codes[ids == i][0] == c]
+        if mine:
+            got = herding_picks(emb[rows], emb[(codes == c) & is_lab], score[rows], ids[rows].astype(str), len(mine))
+            assert list(ids[rows][got]) == mine
+    with pytest.raises(SelectionError, match="needs bins=False"):
+        activead_plus_selection(pool, out, 12, labeled=lab, pick="herding")
+    part = out.take(np.flatnonzero(np.isin(out.sample_token, pool.frames["sample_token"].to_numpy()[
+        pool.frame_rows([c for c in pool.clip_ids if c not in set(lab)])])))
+    with pytest.raises(OutputsError, match="pick 'herding-top' reads the embeddings of the labeled clips too"):
+        activead_plus_selection(pool, part, 12, labeled=lab, bins=False, pick="herding-top")
