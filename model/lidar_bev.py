@@ -218,9 +218,12 @@ def unlabeled_same_split(pool: Pool, labeled_ids) -> list[str]:
 class FittedLidarBEV:
     name = "lidar-bev"
 
-    def __init__(self, config: LidarBEVConfig, net: BEVNet, history: list[dict] | None = None):
+    def __init__(self, config: LidarBEVConfig, net: BEVNet, history: list[dict] | None = None,
+                 name: str | None = None):
         self.config, self.net = config, net.eval()
         self.history = history or []
+        if name is not None:  # a registered variant's name (its checkpoints' planner name)
+            self.name = name
 
     def save(self, path: str) -> None:
         save_checkpoint(path, self.name, {**saved_config(self.config), "train_history": self.history},
@@ -363,9 +366,12 @@ class LidarBEVPlanner:
     name = "lidar-bev"
     config_cls = LidarBEVConfig
     fitted_cls = FittedLidarBEV
+    #: the options a registered variant sets other than ``config_cls``'s defaults; a variant is a
+    #: subclass with its own ``name`` (also its checkpoints' planner name) and these
+    defaults: dict = {}
 
     def __init__(self, **params):
-        self.config = self.config_cls(**params)
+        self.config = self.config_cls(**{**self.defaults, **params})
 
     def get_params(self) -> dict:
         return asdict(self.config)
@@ -419,7 +425,7 @@ class LidarBEVPlanner:
         if cfg.ego_prior:
             fit_ego_prior(net, tg, seed, cfg.device)
         history = train_net(net, cfg, bev, tg, frame_idx, seed, self.loss_fn(cfg, net), progress)
-        return self.fitted_cls(cfg, net, history)
+        return self.fitted_cls(cfg, net, history, name=self.name)
 
     def load(self, path: str):
         _, config, state = load_checkpoint(path, self.name)
@@ -430,19 +436,11 @@ class LidarBEVPlanner:
                 history = config.pop("history")             # the BEV's key; such a checkpoint had the default 2
             if not (isinstance(history, list) and all(isinstance(h, dict) for h in history)):
                 raise CheckpointError(f"{path}: config field 'train_history' is not a list of epoch records")
-        cfg = self.config_cls(**{**checked_config(path, config, self.config_cls), "device": self.config.device})
+        cfg = self.config_cls(**{**self.defaults, **checked_config(path, config, self.config_cls),
+                                 "device": self.config.device})
         net = self.make_net(cfg)
         load_weights(path, net, state)
-        return self.fitted_cls(cfg, net.to(memory_format=torch.channels_last), history)
-
-
-@dataclass
-class LidarBEVFreeConfig(LidarBEVConfig):
-    plan_unlabeled: bool = True    # the plan loss on every clip of the labeled clips' split
-
-
-class FittedLidarBEVFree(FittedLidarBEV):
-    name = "lidar-bev-free"
+        return self.fitted_cls(cfg, net.to(memory_format=torch.channels_last), history, name=self.name)
 
 
 class LidarBEVFreePlanner(LidarBEVPlanner):
@@ -451,17 +449,7 @@ class LidarBEVFreePlanner(LidarBEVPlanner):
     ``lidar-bev-free`` so that ``loop``, ``curate`` and ``bench`` can name it."""
 
     name = "lidar-bev-free"
-    config_cls = LidarBEVFreeConfig
-    fitted_cls = FittedLidarBEVFree
-
-
-@dataclass
-class LidarBEVPriorConfig(LidarBEVConfig):
-    ego_prior: bool = True         # the ego branch fitted first as the ego-status MLP, then frozen
-
-
-class FittedLidarBEVPrior(FittedLidarBEV):
-    name = "lidar-bev-prior"
+    defaults = {"plan_unlabeled": True}
 
 
 class LidarBEVPriorPlanner(LidarBEVPlanner):
@@ -470,17 +458,7 @@ class LidarBEVPriorPlanner(LidarBEVPlanner):
     Registered as ``lidar-bev-prior`` so that ``loop``, ``curate`` and ``bench`` can name it."""
 
     name = "lidar-bev-prior"
-    config_cls = LidarBEVPriorConfig
-    fitted_cls = FittedLidarBEVPrior
-
-
-@dataclass
-class MapBEVConfig(LidarBEVConfig):
-    map_plan: bool = True          # the plan head also reads the map's drivable area ahead
-
-
-class FittedMapBEV(FittedLidarBEV):
-    name = "map-bev"
+    defaults = {"ego_prior": True}
 
 
 class MapBEVPlanner(LidarBEVPlanner):
@@ -490,17 +468,7 @@ class MapBEVPlanner(LidarBEVPlanner):
     annotation; labels still reach the planner only through the Oracle. Registered as ``map-bev``."""
 
     name = "map-bev"
-    config_cls = MapBEVConfig
-    fitted_cls = FittedMapBEV
-
-
-@dataclass
-class MapBEVPriorConfig(MapBEVConfig):
-    ego_prior: bool = True         # the ego branch fitted first as the ego-status MLP, then frozen
-
-
-class FittedMapBEVPrior(FittedLidarBEV):
-    name = "map-bev-prior"
+    defaults = {"map_plan": True}
 
 
 class MapBEVPriorPlanner(LidarBEVPlanner):
@@ -508,5 +476,4 @@ class MapBEVPriorPlanner(LidarBEVPlanner):
     and a plan head that also reads the road ahead. Registered as ``map-bev-prior``."""
 
     name = "map-bev-prior"
-    config_cls = MapBEVPriorConfig
-    fitted_cls = FittedMapBEVPrior
+    defaults = {"map_plan": True, "ego_prior": True}

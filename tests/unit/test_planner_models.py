@@ -23,6 +23,8 @@ def test_registry_names():
     assert get_planner("map-bev").config.map_plan and not get_planner("lidar-bev").config.map_plan
     both = get_planner("map-bev-prior").config
     assert both.map_plan and both.ego_prior and not get_planner("map-bev").config.ego_prior
+    off = get_planner("map-bev-prior", ego_prior=False, epochs=3).config   # given options win over a variant's
+    assert off.map_plan and not off.ego_prior and off.epochs == 3
 
 
 @pytest.mark.parametrize("name", ["lidar-bev-prior", "map-bev-prior"])
@@ -46,6 +48,9 @@ def test_ego_prior_is_the_ego_mlp_fitted_on_the_same_frames_and_stays_frozen(poo
     a.save(path)
     np.testing.assert_array_equal(get_planner(name).load(path).predict(pool, clips).ego_plan,
                                   a.predict(pool, clips).ego_plan)
+    assert a.name == get_planner(name).load(path).name == name          # the variant's name, saved and loaded
+    with pytest.raises(CheckpointError, match=f"field 'planner' is '{name}', expected 'lidar-bev'"):
+        LidarBEVPlanner().load(path)
     c = get_planner(name, epochs=2).fit(pool, train, Oracle(pool), seed=5)
     for k, v in a.net.state_dict().items():
         assert torch.equal(v, c.net.state_dict()[k]), k
