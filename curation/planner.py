@@ -101,7 +101,10 @@ def get_planner(name: str, **kwargs) -> Planner:
     unknown = [k for k in kwargs if not _takes(factory, k)]
     if unknown:
         raise PlannerOptionError(name, unknown)
-    planner = factory(**kwargs)
+    try:
+        planner = factory(**kwargs)
+    except ConfigValueError as e:  # the config class may be a base shared by variants: name the planner asked for
+        raise ConfigValueError(f"planner '{name}': {e}") from None
     missing = [m for m in ("fit", "load") if not callable(getattr(planner, m, None))]
     if missing:
         raise PlannerContractError(f"planner '{name}': '{ep.value}' made a {type(planner).__name__} without "

@@ -419,7 +419,8 @@ register(Strategy("plus-reducible-kcenter", variant(PlusParams, de="reducible", 
                   help="Variant of plus-reducible: farthest-first on the embeddings among each leaf's best reducible DEs."))
 register(Strategy("plus-herding", variant(PlusParams, bins=False, pick="herding"), _PLUS, _ego_diversity_init,
                   needs=("outputs", "embedding"),
-                  help="Variant of activead-plus: kernel herding on the embeddings towards each leaf's mix, no criteria."))
+                  help="Variant of activead-plus: kernel herding on the embeddings towards each leaf's mix "
+                       "(the criteria only break ties)."))
 register(Strategy("plus-reducible-herding", variant(PlusParams, de="reducible", use=("DE",), bins=False,
                                                     pick="herding-top"), _PLUS, _ego_diversity_init,
                   needs=("outputs", "embedding"),

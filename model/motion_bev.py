@@ -13,27 +13,12 @@ plan head about 1 % of L2, boxes with velocities about 10 % (docs/BENCHMARKS.md,
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-from model.lidar_bev import FittedLidarBEV, LidarBEVConfig, LidarBEVPlanner
-
-
-@dataclass
-class MotionBEVConfig(LidarBEVConfig):
-    width: int = 32
-    velocity: bool = True
-    vel_weight: float = 1.0
-    agent_plan: int = 16
-
-
-class FittedMotionBEV(FittedLidarBEV):
-    name = "motion-bev"
+from model.lidar_bev import LidarBEVPlanner
 
 
 class MotionBEVPlanner(LidarBEVPlanner):
-    """lidar-bev with the velocity head and the detection-reading plan head; parameters in
-    :class:`MotionBEVConfig`."""
+    """lidar-bev with the velocity head and the detection-reading plan head: width 32, ``velocity``
+    on with ``vel_weight`` 1, the plan head reading the top 16 detections (``agent_plan``)."""
 
     name = "motion-bev"
-    config_cls = MotionBEVConfig
-    fitted_cls = FittedMotionBEV
+    defaults = {"width": 32, "velocity": True, "vel_weight": 1.0, "agent_plan": 16}

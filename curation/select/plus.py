@@ -81,7 +81,7 @@ ENSEMBLE_SHARE = 0.8
 KCENTER_TOP = 3        # pick="kcenter": farthest-first among a leaf's top KCENTER_TOP × q by score (our choice)
 SAMPLE_POWER = 1.0     # pick="sample": P(clip) ∝ score ** SAMPLE_POWER (power acquisition, β = 1)
 HERDING_MEDIAN_ROWS = 2048  # pick="herding": the bandwidth's median distance over at most this many rows
-HERDING_CHUNK = 1024        # rows of the kernel computed at once (never more than HERDING_CHUNK × N values)
+HERDING_CHUNK = 1024        # leaf rows per block of kernel values (candidates × HERDING_CHUNK at once)
 _REFERENCE_CACHE: dict = {}    # _reference_key(pool, folds) -> (reference outputs, DE of every clip)
 
 
@@ -226,18 +226,27 @@ def diverse_top(emb: np.ndarray, centres: np.ndarray, score: np.ndarray, tiebrea
     return np.concatenate([first, best[got]]).astype(np.int64)
 
 
+def _sq_dists(a: np.ndarray, asq: np.ndarray, b: np.ndarray, bsq: np.ndarray) -> np.ndarray:
+    """(len(a), len(b)) float64 squared distances ‖a − b‖² from the rows' squared norms asq, bsq;
+    what is left of ‖a‖² + ‖b‖² − 2a·b below 1e-12 of ‖a‖² + ‖b‖² is rounding, and is 0 (equal rows)."""
+    norms = asq[:, None] + bsq[None, :]
+    d2 = norms - 2.0 * (a @ b.T)
+    d2[d2 <= 1e-12 * norms] = 0.0
+    return d2
+
+
 def _herding_bandwidth(x: np.ndarray) -> float:
-    """h of the Gaussian kernel exp(−‖a − b‖² / h): the median squared distance between distinct rows
-    of x (N, D) float64, over at most :data:`HERDING_MEDIAN_ROWS` evenly spaced rows; 1.0 when that
-    median is 0 (or N < 2)."""
+    """h of the Gaussian kernel exp(−‖a − b‖² / h): the median of the non-zero squared distances
+    between the rows of x (N, D) float64 (centred: a shift of every row changes nothing), over at
+    most :data:`HERDING_MEDIAN_ROWS` rows evenly spaced in the order given (a leaf of more rows gets a
+    bandwidth from a subsample that depends on that order); 1.0 when all rows are equal (N < 2 too),
+    where every kernel value is 1 whatever h is. Peak memory: HERDING_MEDIAN_ROWS² float64."""
     n = len(x)
-    if n < 2:
-        return 1.0
     sub = x[np.unique(np.linspace(0, n - 1, min(n, HERDING_MEDIAN_ROWS)).round().astype(np.int64))]
     sq = (sub * sub).sum(1)
-    d2 = np.maximum(sq[:, None] + sq[None, :] - 2.0 * sub @ sub.T, 0.0)
-    h = float(np.median(d2[np.triu_indices(len(sub), 1)]))
-    return h if h > 0 and np.isfinite(h) else 1.0
+    d2 = _sq_dists(sub, sq, sub, sq)[np.triu_indices(len(sub), 1)]
+    d2 = d2[d2 > 0]
+    return float(np.median(d2)) if d2.size else 1.0
 
 
 def herding_picks(emb: np.ndarray, centres: np.ndarray, score: np.ndarray, tiebreak: np.ndarray, q: int,
@@ -247,12 +256,14 @@ def herding_picks(emb: np.ndarray, centres: np.ndarray, score: np.ndarray, tiebr
     comes closest to the whole leaf's (greedy MMD minimisation with a constant k(x, x)). Each step takes
     the candidate x of largest μ(x) − Σ_{s∈S} k(x, s) / (|S| + 1), μ(x) the mean of k(x, ·) over the
     leaf's rows (candidates and centres), k(a, b) = exp(−‖a − b‖² / h), h by :func:`_herding_bandwidth`
-    over the leaf's rows. With ``top`` only the min(m, top·q) best scores are candidates (the target is
-    still the whole leaf); None: all m. Ties go to the better score, then the smaller tiebreak.
+    over the leaf's rows (candidates, then centres). With ``top`` only the min(m, top·q) best scores
+    are candidates (the target is still the whole leaf); None: all m. Ties go to the better score,
+    then the smaller tiebreak. The rows are centred on the leaf's mean first.
 
     emb: (m, D) float, the leaf's candidate clip embeddings; centres: (c, D), its labeled clips (c may
-    be 0); score: (m,) float; tiebreak: (m,) str keys; top ≥ 1 or None. Memory O((m + c)·D) beside one
-    chunk of the kernel. Returns (q,) row indices in selection order."""
+    be 0); score: (m,) float; tiebreak: (m,) str keys; top ≥ 1 or None. Memory: the rows, a block of
+    (candidates × :data:`HERDING_CHUNK`) kernel values, and the bandwidth's subsample. Returns (q,) row
+    indices in selection order."""
     if top is not None and int(top) < 1:
         raise SelectionError(f"herding_picks: top must be >= 1 or None, got {top}")
     emb, centres, order = _leaf_batch("herding_picks", emb, centres, score, tiebreak, q,
@@ -261,20 +272,19 @@ def herding_picks(emb: np.ndarray, centres: np.ndarray, score: np.ndarray, tiebr
         return np.zeros(0, dtype=np.int64)
     m = len(emb)
     leaf = np.concatenate([emb, centres])
+    leaf -= leaf.mean(axis=0)
     h = _herding_bandwidth(leaf)
-    cand = emb[order]
+    cand = leaf[order]
     csq, lsq = (cand * cand).sum(1), (leaf * leaf).sum(1)
 
     def kernel_sum(rows: np.ndarray, rsq: np.ndarray) -> np.ndarray:  # Σ over rows of k(candidate, row)
         out = np.zeros(len(cand))
         for a in range(0, len(rows), HERDING_CHUNK):
-            r, s = rows[a:a + HERDING_CHUNK], rsq[a:a + HERDING_CHUNK]
-            d2 = np.maximum(csq[:, None] + s[None, :] - 2.0 * cand @ r.T, 0.0)
-            out += np.exp(-d2 / h).sum(1)
+            out += np.exp(-_sq_dists(cand, csq, rows[a:a + HERDING_CHUNK], rsq[a:a + HERDING_CHUNK]) / h).sum(1)
         return out
 
     mu = kernel_sum(leaf, lsq) / len(leaf)
-    acc = kernel_sum(centres, lsq[m:])
+    acc = kernel_sum(leaf[m:], lsq[m:])
     size = len(centres)
     taken = np.zeros(len(cand), dtype=bool)
     out = np.empty(q, dtype=np.int64)
@@ -282,7 +292,7 @@ def herding_picks(emb: np.ndarray, centres: np.ndarray, score: np.ndarray, tiebr
         gain = np.where(taken, -np.inf, mu - acc / (size + 1))
         u = int(np.argmax(gain))                     # the first of equal gains: the better score
         out[t], taken[u] = order[u], True
-        acc += np.exp(-np.maximum(csq + csq[u] - 2.0 * cand @ cand[u], 0.0) / h)
+        acc += np.exp(-_sq_dists(cand, csq, cand[u:u + 1], csq[u:u + 1])[:, 0] / h)
         size += 1
     return out
 

@@ -133,7 +133,7 @@ def test_a_missing_sweep_file_names_it_and_a_written_one_is_stacked(own):
 def test_a_bad_history_step_is_one_line(bad):
     from curation.errors import ActiveADError
     from curation.planner import get_planner
-    with pytest.raises(ActiveADError, match=r"^MotionBEVConfig: option 'history_step_s': .* (is outside \[0, 10\]|is not "
+    with pytest.raises(ActiveADError, match=r"^planner 'motion-bev': LidarBEVConfig: option 'history_step_s': .* (is outside \[0, 10\]|is not "
                                             r"a finite number)$"):
         get_planner("motion-bev", history_step_s=bad)
     assert get_planner("lidar-bev", history_step_s=0.25).config.bev.history_step_s == 0.25

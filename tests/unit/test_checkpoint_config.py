@@ -101,7 +101,8 @@ def test_a_checkpoint_that_would_run_code_is_one_line_and_runs_nothing(tmp_path)
     ("lidar-bev", {"labels": 1}, "LidarBEVConfig: option 'labels': 1 is not a boolean"),
     ("lidar-bev", {"half_range": 400.0}, "LidarBEVConfig: options half_range=400.0, resolution=0.5: BEV grid cells "
                                          "per side (2·half_range/resolution) = 1600.0 is outside [4, 512]"),
-    ("motion-bev", {"score_min": 2.0}, "MotionBEVConfig: option 'score_min': 2.0 is outside [0, 1]"),
+    ("motion-bev", {"score_min": 2.0}, "LidarBEVConfig: option 'score_min': 2.0 is outside [0, 1]"),
+    ("map-bev-prior", {"width": 0}, "LidarBEVConfig: option 'width': 0 is outside [1, 256]"),
     ("agent-bev", {"dim": 63}, "AgentBEVConfig: options dim=63, heads=4: dim modulo heads"),
     ("ego-mlp", {"hidden": 0}, "EgoMLPConfig: option 'hidden': 0 is outside [1, 4096]"),
 ])
@@ -110,7 +111,7 @@ def test_an_option_out_of_bounds_fails_as_the_planner_is_built(planner, options,
     option, before any training (a width of 0 used to fail inside torch, a NaN lr to train on NaNs)."""
     with pytest.raises(ConfigValueError) as e:
         get_planner(planner, **options)
-    assert str(e.value).startswith(message) and "\n" not in str(e.value)
+    assert str(e.value).startswith(f"planner '{planner}': {message}") and "\n" not in str(e.value)
 
 
 def test_options_inside_the_bounds_build():

@@ -408,7 +408,7 @@ def test_herding_by_hand_takes_the_leaf_mix():
     # equal gains go to the better score, then the smaller id
     same = np.zeros((3, 2))
     assert herding_picks(same, np.zeros((0, 2)), np.array([0.1, 0.9, 0.5]), ids[:3], 1).tolist() == [1]
-    assert herding_picks(same, np.zeros((0, 2)), np.zeros(3), ids[:3], 3).tolist() == [0, 1, 2]
+    assert herding_picks(same, np.zeros((0, 2)), np.zeros(3), np.array(["b", "c", "a"]), 3).tolist() == [2, 0, 1]
     assert herding_picks(emb, np.zeros((0, 2)), score, ids, 0).tolist() == []
 
 
@@ -436,27 +436,44 @@ def test_herding_matches_the_leaf_better_than_random_draws():
     assert _mmd2(x, got, h) < np.quantile(draws, 0.05)
 
 
+def test_herding_bandwidth_ignores_equal_rows_and_shifts():
+    from curation.select.plus import _herding_bandwidth, herding_picks
+    rng = np.random.default_rng(2)
+    emb = rng.normal(size=(40, 4))
+    emb[:32] = emb[0] + 0.0  # most of the leaf one embedding: its pairs are 0, not rounding noise
+    h = _herding_bandwidth(emb)
+    d2 = ((emb[:, None] - emb[None]) ** 2).sum(-1)[np.triu_indices(40, 1)]
+    assert h == pytest.approx(np.median(d2[d2 > 1e-9]), rel=1e-9)
+    assert _herding_bandwidth(emb + 1000.0) == pytest.approx(h, rel=1e-6)
+    assert _herding_bandwidth(np.ones((5, 3))) == 1.0 and _herding_bandwidth(np.ones((1, 3))) == 1.0
+    ids, score = np.array([f"c{i:02d}" for i in range(40)]), np.zeros(40)
+    assert herding_picks(emb + 1000.0, np.zeros((0, 4)), score, ids, 6).tolist() == \
+        herding_picks(emb, np.zeros((0, 4)), score, ids, 6).tolist()
+
+
 @settings(max_examples=200, deadline=None)
 @given(st.integers(1, 30), st.integers(0, 5), st.sampled_from([None, 1, 2, 4]), st.data())
-def test_herding_picks_distinct_rows_among_the_best_and_repeat(m, n_centres, top, data):
+def test_herding_picks_distinct_rows_among_the_best_whatever_the_row_order(m, n_centres, top, data):
     from curation.select.plus import herding_picks
     q = data.draw(st.integers(0, m))
     rng = np.random.default_rng(data.draw(st.integers(0, 10_000)))
     emb, centres = rng.normal(size=(m, 3)), rng.normal(size=(n_centres, 3))
-    emb[: m // 2] = emb[0]  # duplicates: a bandwidth from equal rows, equal gains
+    emb[: m // 2] = emb[0]  # duplicates: equal gains, broken by score, then id
     score = rng.random(m).round(1)
     ids = np.array([f"c{i:02d}" for i in range(m)])
     got = herding_picks(emb, centres, score, ids, q, top=top)
     assert len(got) == q == len(set(got.tolist()))
-    assert got.tolist() == herding_picks(emb.copy(), centres.copy(), score.copy(), ids, q, top=top).tolist()
+    perm = rng.permutation(m)  # the same clips in another order: the same clips picked, in the same order
+    again = herding_picks(emb[perm], centres, score[perm], ids[perm], q, top=top)
+    assert ids[perm][again].tolist() == ids[got].tolist()
     if top is not None:
         allowed = np.lexsort((ids, -score))[: min(m, top * q)]
         assert set(got.tolist()) <= set(allowed.tolist())
 
 
-def test_herding_picks_on_a_pool(pool):
+def test_herding_picks_on_a_pool(pool, monkeypatch):
     from curation.select.coreset import clip_embeddings
-    from curation.select.plus import _leaf_codes, herding_picks
+    from curation.select.plus import KCENTER_TOP, _leaf_codes, herding_picks
     out = random_outputs(pool, 8, embedding=True)
     lab = list(pool.clips.index[::5])
     base = activead_plus_selection(pool, out, 15, labeled=lab, bins=False)
@@ -472,13 +489,20 @@ def test_herding_picks_on_a_pool(pool):
     ids = np.asarray(pool.clips.index, dtype=object)
     is_lab = np.isin(ids, lab)
     emb = clip_embeddings(pool, out, list(ids))
-    score = sel.scores["score"].reindex(ids).to_numpy()
-    for c in np.unique(codes):  # each leaf's picks are the kernel's, its labeled clips the centres
-        rows = np.flatnonzero((codes == c) & ~is_lab)
-        mine = [i for i in sel.ids if codes[ids == i][0] == c]
-        if mine:
-            got = herding_picks(emb[rows], emb[(codes == c) & is_lab], score[rows], ids[rows].astype(str), len(mine))
-            assert list(ids[rows][got]) == mine
+    for s, top_k in ((sel, None), (top, KCENTER_TOP)):  # each leaf's picks are the kernel's, its labeled clips the centres
+        score = s.scores["score"].reindex(ids).to_numpy()
+        for c in np.unique(codes):
+            rows = np.flatnonzero((codes == c) & ~is_lab)
+            mine = [i for i in s.ids if codes[ids == i][0] == c]
+            if mine:
+                got = herding_picks(emb[rows], emb[(codes == c) & is_lab], score[rows], ids[rows].astype(str),
+                                    len(mine), top=top_k)
+                assert list(ids[rows][got]) == mine
+    import curation.select.plus as plus
+    monkeypatch.setattr(plus, "KCENTER_TOP", 1)  # herding among each leaf's top 1·q: its top q by score
+    one = activead_plus_selection(pool, out, 15, labeled=lab, bins=False, pick="herding-top")
+    assert sorted(one.ids) == sorted(base.ids) and sorted(sel.ids) != sorted(base.ids)
+    monkeypatch.undo()
     with pytest.raises(SelectionError, match="needs bins=False"):
         activead_plus_selection(pool, out, 12, labeled=lab, pick="herding")
     part = out.take(np.flatnonzero(np.isin(out.sample_token, pool.frames["sample_token"].to_numpy()[
