@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import json
 import math
 import os
 from typing import Annotated
@@ -232,24 +233,38 @@ def score(outputs: Outputs = ..., alpha: Alpha = 1.0, beta: Beta = 1.0, eps_a: E
 
 
 @manifest_app.command("verify")
-def verify(manifest: Annotated[str, typer.Argument(help="Manifest JSON to check.")],
+def verify(manifests: Annotated[list[str], typer.Argument(help="Manifest JSON files to check.")],
            dataroot: DataRoot = None, version: Version = None, splits: Splits = None, split: Split = None,
            as_json: AsJson = False):
-    """Re-check a manifest: re-run its strategy, parameters and inputs (files checked by sha256) and
-    compare every recorded field and the CSV twin; exit 0 if all agree, 1 if not.
+    """Re-check manifests: re-run each one's strategy, parameters and inputs (files checked by sha256)
+    and compare every recorded field and the CSV twin; exit 0 if all agree, 1 if any does not.
 
-    Without --dataroot the pool recorded in the manifest is opened."""
+    Without --dataroot the pool recorded in each manifest is opened, once per pool for all of them
+    (a benchmark folder's rounds: ``activead manifest verify DIR/runs/*/seed*/rounds/*/manifest.json``).
+    With several manifests each line names its file and a last line counts them; --json writes one
+    object per manifest per line."""
     from curation.manifest import read_manifest, verify_manifest
+    from curation.pool import PoolSource, open_source
 
-    m = read_manifest(manifest)
-    pool = None
-    if dataroot is not None:
-        tau_c = float(m.params.get("tau_c", m.pool_tau_c))
-        pool = _pool(dataroot, version, splits, split if split is not None else m.pool_source.get("split"),
-                     tau_c)
-    ok, msg = verify_manifest(m, pool, path=manifest)
-    if as_json:
-        typer.echo(dumps({"manifest": manifest, "ok": ok, "message": msg}))
-    else:
-        typer.echo(f"{'OK' if ok else 'MISMATCH'}: {msg}")
-    raise typer.Exit(0 if ok else 1)
+    read = [(path, read_manifest(path)) for path in manifests]   # a bad file stops before any re-run
+    pools: dict[str, object] = {}
+    good = 0
+    for path, m in read:
+        if dataroot is not None:
+            tau_c = float(m.params.get("tau_c", m.pool_tau_c))
+            pool = _pool(dataroot, version, splits, split if split is not None else m.pool_source.get("split"),
+                         tau_c)
+        else:
+            key = json.dumps(m.pool_source, sort_keys=True)
+            if key not in pools:
+                pools[key] = open_source(PoolSource.from_dict(m.pool_source), tau_c=float(m.pool_tau_c))
+            pool = pools[key]
+        ok, msg = verify_manifest(m, pool, path=path)
+        good += ok
+        if as_json:
+            typer.echo(dumps({"manifest": path, "ok": ok, "message": msg}))
+        else:
+            typer.echo(f"{'OK' if ok else 'MISMATCH'}: " + (f"{path}: " if len(read) > 1 else "") + msg)
+    if len(read) > 1 and not as_json:
+        typer.echo(f"{good} of {len(read)} manifests verified")
+    raise typer.Exit(0 if good == len(read) else 1)

@@ -33,8 +33,8 @@ def ego_mlp():
     return EgoMLP(epochs=10)
 
 
-def verify_cli(path, capsys, monkeypatch) -> tuple[int, str]:
-    monkeypatch.setattr(sys, "argv", ["activead", "manifest", "verify", path])
+def verify_cli(*paths, capsys, monkeypatch) -> tuple[int, str]:
+    monkeypatch.setattr(sys, "argv", ["activead", "manifest", "verify", *paths])
     try:
         main()
         code = 0
@@ -52,8 +52,24 @@ def test_activead_rounds_verify_and_a_tampered_one_fails(pool, tmp_path, capsys,
     for p in paths:
         m = read_manifest(p)
         assert m.strategy == "activead" and m.step == "query" and m.outputs["path"] == "outputs.npz"
-        code, out = verify_cli(p, capsys, monkeypatch)
+        code, out = verify_cli(p, capsys=capsys, monkeypatch=monkeypatch)
         assert code == 0 and out.startswith("OK"), out
+    # both rounds in one call: one line each, naming its file, the pool opened once for both
+    import curation.pool as pool_module
+    opened = []
+    real = pool_module.open_source
+    monkeypatch.setattr(pool_module, "open_source", lambda *a, **k: opened.append(a) or real(*a, **k))
+    code, out = verify_cli(*paths, capsys=capsys, monkeypatch=monkeypatch)
+    lines = out.splitlines()
+    assert code == 0 and len(opened) == 1, out
+    assert [ln.split(": ")[:2] for ln in lines[:2]] == [["OK", p] for p in paths]
+    assert lines[2] == "2 of 2 manifests verified"
+    monkeypatch.setattr(pool_module, "open_source", real)
+    # a file that is not a manifest stops the call before any re-run: one line naming it, exit 2
+    bad = tmp_path / "bad.json"
+    bad.write_text("{")
+    code, out = verify_cli(paths[0], str(bad), capsys=capsys, monkeypatch=monkeypatch)
+    assert code == 2 and str(bad) in out and "OK" not in out and len(out.strip().splitlines()) == 1, out
     # the run folder moves: the round's inputs travel with it
     moved = tmp_path / "moved"
     shutil.move(str(run), str(moved))
@@ -65,14 +81,20 @@ def test_activead_rounds_verify_and_a_tampered_one_fails(pool, tmp_path, capsys,
     data["ego_plan"] = data["ego_plan"] + 0.5
     with open(o, "wb") as f:
         np.savez(f, **data)
-    code, out = verify_cli(str(moved / "rounds" / "01" / "manifest.json"), capsys, monkeypatch)
+    code, out = verify_cli(str(moved / "rounds" / "01" / "manifest.json"), capsys=capsys, monkeypatch=monkeypatch)
     assert code == 1 and "outputs file" in out and "sha256" in out, out
+    # with the untouched round 0 beside it: exit 1, each line its own verdict
+    both = [str(moved / "rounds" / r / "manifest.json") for r in ("00", "01")]
+    code, out = verify_cli(*both, "--json", capsys=capsys, monkeypatch=monkeypatch)
+    rows = [json.loads(ln) for ln in out.splitlines()]
+    assert code == 1 and [(r["manifest"], r["ok"]) for r in rows] == [(both[0], True), (both[1], False)], out
+    assert "outputs file" in rows[1]["message"]
     # and a hand-edited pick in round 0's manifest fails too
     p0 = str(moved / "rounds" / "00" / "manifest.json")
     d = json.load(open(p0))
     d["selected"][0]["category"] = "O" if d["selected"][0]["category"] != "O" else "S"
     json.dump(d, open(p0, "w"), indent=1)
-    code, out = verify_cli(p0, capsys, monkeypatch)
+    code, out = verify_cli(p0, capsys=capsys, monkeypatch=monkeypatch)
     assert code == 1 and "MISMATCH" in out, out
 
 
@@ -93,8 +115,8 @@ def test_curate_manifest_verifies_through_its_rounds(pool, tmp_path, capsys, mon
                        str(tmp_path / "labels.run"), out, progress=False)
     m = read_manifest(out)
     assert m.strategy == "loop:activead" and len(m.parts) == 1 and m.ids == rounds[-1].labeled
-    code, text = verify_cli(out, capsys, monkeypatch)
+    code, text = verify_cli(out, capsys=capsys, monkeypatch=monkeypatch)
     assert code == 0 and text.startswith("OK"), text
     os.remove(str(tmp_path / "labels.run" / "rounds" / "00" / "outputs.npz"))
-    code, text = verify_cli(out, capsys, monkeypatch)
+    code, text = verify_cli(out, capsys=capsys, monkeypatch=monkeypatch)
     assert code == 1 and "outputs file" in text, text
