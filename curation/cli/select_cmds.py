@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
-import json
 import math
 import os
 from typing import Annotated
@@ -237,34 +236,45 @@ def verify(manifests: Annotated[list[str], typer.Argument(help="Manifest JSON fi
            dataroot: DataRoot = None, version: Version = None, splits: Splits = None, split: Split = None,
            as_json: AsJson = False):
     """Re-check manifests: re-run each one's strategy, parameters and inputs (files checked by sha256)
-    and compare every recorded field and the CSV twin; exit 0 if all agree, 1 if any does not.
+    and compare every recorded field and the CSV twin; exit 0 if all agree, 1 if any does not, 2 if
+    one could not be checked.
 
-    Without --dataroot the pool recorded in each manifest is opened, once per pool for all of them
-    (a benchmark folder's rounds: ``activead manifest verify DIR/runs/*/seed*/rounds/*/manifest.json``).
-    With several manifests each line names its file and a last line counts them; --json writes one
-    object per manifest per line."""
+    Without --dataroot the pool recorded in each manifest is opened; each pool is opened once for all
+    the manifests that name it (a benchmark folder's rounds:
+    ``activead manifest verify DIR/runs/*/seed*/rounds/*/manifest.json``). With several manifests each
+    line names its file, one that cannot be checked (e.g. its pool is gone) is an ERROR line and the
+    others are still checked, and a last line counts them; --json writes one object per manifest per
+    line."""
+    from curation.errors import ActiveADError
     from curation.manifest import read_manifest, verify_manifest
     from curation.pool import PoolSource, open_source
 
     read = [(path, read_manifest(path)) for path in manifests]   # a bad file stops before any re-run
-    pools: dict[str, object] = {}
-    good = 0
+    pools: dict[tuple, object] = {}
+    good = failed = 0
     for path, m in read:
-        if dataroot is not None:
-            tau_c = float(m.params.get("tau_c", m.pool_tau_c))
-            pool = _pool(dataroot, version, splits, split if split is not None else m.pool_source.get("split"),
-                         tau_c)
-        else:
-            key = json.dumps(m.pool_source, sort_keys=True)
-            if key not in pools:
-                pools[key] = open_source(PoolSource.from_dict(m.pool_source), tau_c=float(m.pool_tau_c))
-            pool = pools[key]
-        ok, msg = verify_manifest(m, pool, path=path)
+        tau_c = float(m.params.get("tau_c", m.pool_tau_c))
+        try:
+            if dataroot is not None:
+                key = ("dataroot", split if split is not None else m.pool_source.get("split"), tau_c)
+                if key not in pools:
+                    pools[key] = _pool(dataroot, version, splits, key[1], tau_c)
+            else:
+                key = (PoolSource.from_dict(m.pool_source),)
+                if key not in pools:   # verify_manifest re-thresholds a pool opened at another tau_c
+                    pools[key] = open_source(key[0], tau_c=tau_c)
+            ok, msg = verify_manifest(m, pools[key], path=path)
+        except ActiveADError as e:
+            if len(read) == 1:
+                raise
+            failed += 1
+            typer.echo(dumps({"manifest": path, "ok": False, "error": str(e)}) if as_json else f"ERROR: {path}: {e}")
+            continue
         good += ok
         if as_json:
             typer.echo(dumps({"manifest": path, "ok": ok, "message": msg}))
         else:
             typer.echo(f"{'OK' if ok else 'MISMATCH'}: " + (f"{path}: " if len(read) > 1 else "") + msg)
     if len(read) > 1 and not as_json:
-        typer.echo(f"{good} of {len(read)} manifests verified")
-    raise typer.Exit(0 if good == len(read) else 1)
+        typer.echo(f"{good} of {len(read)} manifests verified" + (f", {failed} could not be checked" if failed else ""))
+    raise typer.Exit(2 if failed else 0 if good == len(read) else 1)

@@ -65,6 +65,15 @@ def test_activead_rounds_verify_and_a_tampered_one_fails(pool, tmp_path, capsys,
     assert [ln.split(": ")[:2] for ln in lines[:2]] == [["OK", p] for p in paths]
     assert lines[2] == "2 of 2 manifests verified"
     monkeypatch.setattr(pool_module, "open_source", real)
+    # a manifest whose pool is gone is an ERROR line; the others are still checked; exit 2
+    gone = tmp_path / "gone.json"
+    d = json.load(open(paths[1]))
+    d["pool"]["source"]["dataroot"] = str(tmp_path / "no-such-pool")
+    gone.write_text(json.dumps(d))
+    code, out = verify_cli(str(gone), paths[0], capsys=capsys, monkeypatch=monkeypatch)
+    lines = out.splitlines()
+    assert code == 2 and lines[0].startswith(f"ERROR: {gone}: ") and lines[1].startswith(f"OK: {paths[0]}: "), out
+    assert lines[2] == "1 of 2 manifests verified, 1 could not be checked"
     # a file that is not a manifest stops the call before any re-run: one line naming it, exit 2
     bad = tmp_path / "bad.json"
     bad.write_text("{")
