@@ -399,7 +399,10 @@ def _check_params(params: dict, strategy: str, path: str) -> None:
         raise ManifestError(f"{path}: field 'params': {e}") from None
 
 
-def _open_pool(manifest: Manifest, pool=None):
+def open_manifest_pool(manifest: Manifest, pool=None):
+    """``pool`` (or, when None, the pool the manifest records, opened) at the τc of the manifest's
+    selection (its params' ``tau_c``, else the pool's recorded one); a pool at another τc is
+    re-thresholded, not changed in place."""
     from curation.pool import open_source
 
     tau_c = float(manifest.params.get("tau_c", manifest.pool_tau_c))
@@ -420,7 +423,7 @@ def rerun(manifest: Manifest, pool=None, base_dir: str | None = None):
     except SelectionError:
         raise ManifestError(f"field 'strategy': '{manifest.strategy}' cannot be re-run here "
                             f"(known: {', '.join(strategies.names())})") from None
-    pool = _open_pool(manifest, pool)
+    pool = open_manifest_pool(manifest, pool)
     params = strat.params.from_dict(manifest.params)
     n = manifest.params.get("n", manifest.budget)
     if isinstance(n, bool) or not isinstance(n, int):
@@ -507,7 +510,7 @@ def verify_manifest(manifest: Manifest, pool=None, path: str | None = None) -> t
     except SelectionError:
         return False, (f"strategy '{manifest.strategy}' cannot be re-run by verify "
                        f"(known: {', '.join(strategies.names())})")
-    pool = _open_pool(manifest, pool)
+    pool = open_manifest_pool(manifest, pool)
     if pool.fingerprint != manifest.pool_fingerprint:
         return False, (f"pool fingerprint differs: manifest {manifest.pool_fingerprint[:12]}…, "
                        f"pool {pool.fingerprint[:12]}…")

@@ -246,8 +246,8 @@ def verify(manifests: Annotated[list[str], typer.Argument(help="Manifest JSON fi
     others are still checked, and a last line counts them; --json writes one object per manifest per
     line."""
     from curation.errors import ActiveADError
-    from curation.manifest import read_manifest, verify_manifest
-    from curation.pool import PoolSource, open_source
+    from curation.manifest import open_manifest_pool, read_manifest, verify_manifest
+    from curation.pool import PoolSource
 
     read = [(path, read_manifest(path)) for path in manifests]   # a bad file stops before any re-run
     pools: dict[tuple, object] = {}
@@ -262,7 +262,7 @@ def verify(manifests: Annotated[list[str], typer.Argument(help="Manifest JSON fi
             else:
                 key = (PoolSource.from_dict(m.pool_source),)
                 if key not in pools:   # verify_manifest re-thresholds a pool opened at another tau_c
-                    pools[key] = open_source(key[0], tau_c=tau_c)
+                    pools[key] = open_manifest_pool(m)
             ok, msg = verify_manifest(m, pools[key], path=path)
         except ActiveADError as e:
             if len(read) == 1:
